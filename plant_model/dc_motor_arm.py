@@ -20,15 +20,23 @@ The motor is the DC motor of the University of Michigan "Control Tutorials for M
 gravity torque (0.098 N.m at most) then needs up to about 10 A, i.e. 10 V, at the motor.
 
 Normal form ``zeta = (y, y', y'')``: ``zeta3' = alpha(zeta) + beta u`` with ``beta = K / (J_t L)``.
+
+:func:`step` runs the compiled twin of the Python reference :func:`step_python` (``_plant.c``, through
+:mod:`plant_model._native`) when it is available, and :func:`step_python` otherwise (``NFBC_KERNEL=0``,
+no C compiler): the same arithmetic in the same order, so the same bits (tests/plant).
 """
 from __future__ import annotations
 
+import ctypes
 import math
 from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
-__all__ = ["DcMotorArmParams", "derivatives", "step", "to_normal_form", "exact_model"]
+from . import _native
+
+__all__ = ["DcMotorArmParams", "derivatives", "step", "step_python", "to_normal_form",
+           "exact_model"]
 
 
 @dataclass(frozen=True)
@@ -70,8 +78,53 @@ def derivatives(x, u: float, p: DcMotorArmParams) -> np.ndarray:
     return np.array([om, dom, di])
 
 
+_Coefficients = ctypes.c_double * 6
+_State = ctypes.c_double * 3
+_INT_MAX = 2**31 - 1
+_last_coefficients: list = [None, None]  # [params, their _Coefficients]: one plant, few changes
+
+
+def _coefficients(p: DcMotorArmParams) -> tuple[float, ...]:
+    """``(K, b, m g l, J_t, R, L)``: what :func:`derivatives` computes from ``p``, in its order."""
+    return p.K, p.b, p.m * p.g * p.l, p.J_t, p.R, p.L
+
+
 def step(x, u: float, h: float, p: DcMotorArmParams, substeps: int = 10) -> np.ndarray:
-    """Advance over ``h`` with ``u`` held (classical RK4, ``substeps`` sub-steps)."""
+    """Advance over ``h`` with ``u`` held (classical RK4, ``substeps`` sub-steps).
+
+    The compiled twin of :func:`step_python` when available (bit-identical), else that function.
+
+    Parameters
+    ----------
+    x : array_like, shape (3,)
+    u : float  [V], held over the step
+    h : float  [s], > 0
+    p : DcMotorArmParams
+    substeps : int, >= 1
+
+    Returns
+    -------
+    ndarray, shape (3,)
+    """
+    lib = _native.library()
+    if lib is None or type(substeps) is not int or not 1 <= substeps <= _INT_MAX:
+        return step_python(x, u, h, p, substeps)
+    if not (h > 0.0 and math.isfinite(h)):
+        raise ValueError(f"step size h={h!r}: must be finite and > 0")
+    x = np.asarray(x, dtype=float)
+    if not np.all(np.isfinite(x)) or not math.isfinite(u):
+        raise ValueError(f"plant state {x!r} or input u={u!r} is not finite")
+    if x.shape != (3,):
+        return step_python(x, u, h, p, substeps)
+    if _last_coefficients[0] is not p:
+        _last_coefficients[:] = [p, _Coefficients(*_coefficients(p))]
+    state = _State(*x.tolist())
+    lib.nfbc_dc_motor_arm_step(_last_coefficients[1], state, float(u), float(h), substeps)
+    return np.array(state[:])
+
+
+def step_python(x, u: float, h: float, p: DcMotorArmParams, substeps: int = 10) -> np.ndarray:
+    """The reference of :func:`step` in Python (same arguments, results and errors)."""
     if not (h > 0.0 and math.isfinite(h)):
         raise ValueError(f"step size h={h!r}: must be finite and > 0")
     x = np.asarray(x, dtype=float)

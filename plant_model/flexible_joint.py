@@ -23,18 +23,25 @@ classical RK4 with ``substeps`` sub-steps. Twenty sub-steps of a 0.01 s sample s
 2e-9 rad of ``scipy.integrate.solve_ivp`` at tight tolerances over the whole operating range (motor
 rates up to 40 rad/s, torques up to 15 N.m); ten sub-steps reach 4e-8 rad there (tests/plant).
 
+:func:`step` runs the compiled twin of the Python reference :func:`step_python` (``_plant.c``, through
+:mod:`plant_model._native`) when it is available, and :func:`step_python` otherwise (``NFBC_KERNEL=0``,
+no C compiler): the same arithmetic in the same order, so the same bits (tests/plant).
+
 References
 ----------
 The paper, Section 5 and Table 1; g = 9.81 m/s^2.
 """
 from __future__ import annotations
 
+import ctypes
 import math
 from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
-__all__ = ["FlexibleJointParams", "derivatives", "step", "true_functions"]
+from . import _native
+
+__all__ = ["FlexibleJointParams", "derivatives", "step", "step_python", "true_functions"]
 
 
 @dataclass(frozen=True)
@@ -123,8 +130,37 @@ def derivatives(x, u: float, p: FlexibleJointParams) -> np.ndarray:
     return np.array([x2, dx2, x4, dx4])
 
 
+def _checked(x, u: float, h: float, substeps: int) -> np.ndarray:
+    """``x`` as a float array, after the checks of :func:`step` (ValueError naming the bad value)."""
+    if not (h > 0.0 and math.isfinite(h)):
+        raise ValueError(f"step size h={h!r}: must be finite and > 0")
+    if substeps < 1:
+        raise ValueError(f"substeps={substeps!r}: must be >= 1")
+    x = np.asarray(x, dtype=float)
+    if not np.all(np.isfinite(x)) or not math.isfinite(u):
+        raise ValueError(f"plant state {x!r} or input u={u!r} is not finite")
+    return x
+
+
+def _coefficients(p: FlexibleJointParams) -> tuple[float, ...]:
+    """``(k, grav, c2, kr, dr, M, kr2, c4, J)`` of :func:`step_python`, by the same expressions."""
+    k, d, r = p.k, p.d, p.r
+    grav = (p.m_l * p.a + p.m_p * p.b) * p.g
+    c2, kr, dr, M = p.c_l + d, k / r, d / r, p.M
+    kr2, c4, J = k / r**2, p.c_m + d / r**2, p.J_eq
+    return k, grav, c2, kr, dr, M, kr2, c4, J
+
+
+_Coefficients = ctypes.c_double * 9
+_State = ctypes.c_double * 4
+_INT_MAX = 2**31 - 1
+_last_coefficients: list = [None, None]  # [params, their _Coefficients]: one plant, few changes
+
+
 def step(x, u: float, h: float, p: FlexibleJointParams, substeps: int = 20) -> np.ndarray:
     """Advance the state over ``h`` seconds with ``u`` held, by ``substeps`` classical RK4 steps.
+
+    The compiled twin of :func:`step_python` when available (bit-identical), else that function.
 
     Parameters
     ----------
@@ -137,14 +173,29 @@ def step(x, u: float, h: float, p: FlexibleJointParams, substeps: int = 20) -> n
     Returns
     -------
     ndarray, shape (4,)
+
+    Raises
+    ------
+    ValueError
+        ``h`` not finite and > 0, ``substeps`` < 1, or a non-finite state or input.
     """
-    if not (h > 0.0 and math.isfinite(h)):
-        raise ValueError(f"step size h={h!r}: must be finite and > 0")
-    if substeps < 1:
-        raise ValueError(f"substeps={substeps!r}: must be >= 1")
-    x = np.asarray(x, dtype=float)
-    if not np.all(np.isfinite(x)) or not math.isfinite(u):
-        raise ValueError(f"plant state {x!r} or input u={u!r} is not finite")
+    lib = _native.library()
+    if lib is None or type(substeps) is not int or substeps > _INT_MAX:
+        return step_python(x, u, h, p, substeps)
+    x = _checked(x, u, h, substeps)
+    if x.shape != (4,):  # what the reference refuses when it unpacks the state
+        return step_python(x, u, h, p, substeps)
+    if _last_coefficients[0] is not p:
+        _last_coefficients[:] = [p, _Coefficients(*_coefficients(p))]
+    state = _State(*x.tolist())
+    lib.nfbc_flexible_joint_step(_last_coefficients[1], state, float(u), float(h), substeps)
+    return np.array(state[:])
+
+
+def step_python(x, u: float, h: float, p: FlexibleJointParams,
+                substeps: int = 20) -> np.ndarray:
+    """The reference of :func:`step` in Python (same arguments, results and errors)."""
+    x = _checked(x, u, h, substeps)
     # The arithmetic of derivatives(), on plain floats (bit-identical, without per-call arrays).
     k, d, r = p.k, p.d, p.r
     grav = (p.m_l * p.a + p.m_p * p.b) * p.g
