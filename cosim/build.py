@@ -6,11 +6,16 @@ Each FMU is staged in a temporary directory and contains, under ``resources/``:
   pythonfmu imports the slave by that name, and two FMUs whose modules share a name collide in one
   process (the second gets the first one's cached module);
 * the project packages the slave needs, copied from this repository (``plant_model/``, and from
-  ``fmu_src/`` only ``fmi_support.py`` for the plant; the whole of ``fmu_src/`` for the controller).
+  ``fmu_src/`` only ``fmi_support.py`` and ``native.py`` for the plants; the whole of ``fmu_src/``
+  for the controller).
   Both FMUs carry a package named ``fmu_src``; the entry module imports its own FMU's copies and
   keeps them under private names, whatever same-named modules the process holds (another FMU's, or
   the host's installed project; see the entry module's docstring). So each FMU runs the code it was
   built with, and neither disturbs the host nor the other FMU;
+* compiled helpers, built here with the system C compiler (:mod:`fmu_src.native`): the
+  controller's ``fmu_src/core/_kernel.so`` and the plants' ``plant_model/_plant.so``. Without a
+  compiler the build prints a note and the FMU runs its Python (numpy) code, compiling the helper
+  on first use into the user's cache if a compiler is there at run time;
 * ``requirements.txt`` with the third-party packages it imports (bounds from pyproject.toml), for
   ``pythonfmu deploy``.
 
@@ -78,7 +83,7 @@ FMU_SPECS: dict[str, FmuSpec] = {
         model="FlexibleJointPlant",
         module="nfbc_plant_fmu",
         target="plant_model.plant_fmu",
-        sources=("plant_model", "fmu_src/fmi_support.py"),
+        sources=("plant_model", "fmu_src/fmi_support.py", "fmu_src/native.py"),
         requirements=("numpy",),
     ),
     # The controller FMU: fmu_src/controller_fmu.py defines NeuroFuzzyController on top of
@@ -95,7 +100,7 @@ FMU_SPECS: dict[str, FmuSpec] = {
         model="DcMotorArm",
         module="nfbc_dc_motor_fmu",
         target="plant_model.dc_motor_fmu",
-        sources=("plant_model", "fmu_src/fmi_support.py"),
+        sources=("plant_model", "fmu_src/fmi_support.py", "fmu_src/native.py"),
         requirements=("numpy",),
     ),
     # Baselines with the controller's y -> u interface (docs/baselines.md).
@@ -180,6 +185,13 @@ if getattr(sys.modules.get(__name__), "__dict__", None) is globals():  # loaded 
 '''
 
 
+def _one_line(exc: BaseException) -> str:
+    """An exception as one line, with a compiler's first message when there is one."""
+    stderr = getattr(exc, "stderr", None)
+    text = stderr.decode("utf-8", "replace") if isinstance(stderr, bytes) else (stderr or "")
+    return " ".join(f"{exc} {text.strip().splitlines()[0] if text.strip() else ''}".split())
+
+
 def _requirements(spec: FmuSpec) -> str:
     """Requirement lines for ``spec``, with the version bounds of pyproject.toml."""
     with open(REPO / "pyproject.toml", "rb") as f:
@@ -210,6 +222,14 @@ def _stage(spec: FmuSpec, staging: Path) -> tuple[Path, list[Path]]:
             compile_kernel(kernel_src.with_suffix(".so"))
         except Exception as exc:  # noqa: BLE001 - no compiler: the FMU runs its numpy path
             print(f"build: compiled kernel skipped ({exc}); the FMU uses its numpy path")
+    plant_src = staging / "plant_model" / "_plant.c"
+    if plant_src.is_file():  # ship the plants' compiled RK4 steps (optional: Python otherwise)
+        from fmu_src.native import compile_to
+        try:
+            compile_to(plant_src, plant_src.with_suffix(".so"))
+        except Exception as exc:  # noqa: BLE001 - no compiler: the FMU runs its Python steps
+            print(f"build: compiled plant steps skipped ({_one_line(exc)}); {spec.model} uses "
+                  "its Python steps")
     for top in tops:  # a package copied in part gets a plain __init__ of its own
         init = top / "__init__.py"
         if not init.exists():
