@@ -220,3 +220,455 @@ int nfbc_model_last(const double *dv, const int *fi, const double *fd, const int
     fg[1] = gv;
     return (isnan(fv) || isnan(gv)) ? 1 : 0;
 }
+
+/* ============================================================================================
+ * The whole controller step (fast path of Controller.step; kernel.py: FastStep).
+ *
+ * Covers the ordinary sample of a configuration with filter identification of equation m,
+ * analytic backstepping and constant VSC weights, while commissioning (t_k < 0) and tracking
+ * (t_k > 0): filters, change test, RLS with eigenvalue bounds, observer, identified system,
+ * reference, control law (13)-(15) and the adaptive bound (14). It returns STEP_BAIL, touching
+ * nothing, for what it leaves to the Python reference path: the first sample, the start of
+ * tracking, a detected change and the restart after it, and any numerical failure (which the
+ * Python path then reports with its message).
+ * ============================================================================================ */
+
+#define MAXP 64          /* identified parameters */
+#ifndef M_PI
+#define M_PI 3.14159265358979323846
+#endif
+#define STEP_OK 0
+#define STEP_BAIL 1
+
+/* integer constants (si) */
+enum {
+    I_M, I_N, I_NSUB, I_NCOMM, I_NEXCITE, I_NP, I_NF, I_NACT, I_NR, I_NW, I_IDENTIFY,
+    I_FILTER, I_ADAPT_TRACK, I_NORMALIZE, I_DIRECTIONAL, I_DETECT, I_VSC, I_EXTENDED,
+    I_OBS_MODEL_COMM, I_HAS_BOUNDS, I_NHOLDOFF, I_NRESTART, I_F_ID, I_G_ID, I_ACTIVE, I_COUNT
+};
+/* double constants (sd): scalars first, then offsets (in si) of the arrays */
+enum {
+    D_T, D_LAM, D_PMIN, D_PMAX, D_TLAM, D_TPMIN, D_TPMAX, D_THR, D_FLOOR, D_ADET, D_RGAIN,
+    D_MU, D_GAMMA, D_SIGMA, D_KMIN, D_KMAX, D_GMIN, D_SGAIN, D_UMAX, D_FKNOWN, D_GKNOWN,
+    D_COUNT
+};
+/* array offsets into sd, stored in si after I_COUNT */
+enum {
+    A_PHIY, A_G0Y, A_G1Y, A_PHIU, A_G0U, A_CMAP, A_LOWER, A_UPPER, A_RA, A_RPHI, A_RGAM,
+    A_FZ, A_FXD, A_FNUM, A_WC, A_PRIOR, A_EXC, A_COUNT
+};
+/* state pointers */
+enum { S_XE, S_THETA, S_P, S_WY, S_WU, S_WR, S_K, S_MEM, S_DIAG, S_XI, S_COUNT };
+/* scalars in/out */
+enum { C_K, C_YPREV, C_U, C_IDLEVEL, C_IDQUIET, C_KCHANGE, C_PHASE, C_PDIM, C_COUNT };
+
+static double dot(const double *a, const double *b, int n)
+{
+    double s = 0.0;
+    for (int i = 0; i < n; ++i) s += a[i] * b[i];
+    return s;
+}
+
+/* Cholesky test: does the symmetric A (n x n) have a Cholesky factor (all pivots > 0)? */
+static int cholesky_ok(const double *A, int n, double *L)
+{
+    for (int j = 0; j < n; ++j) {
+        double d = A[j * n + j];
+        for (int k = 0; k < j; ++k) d -= L[j * n + k] * L[j * n + k];
+        if (!(d > 0.0)) return 0;
+        double ljj = sqrt(d);
+        L[j * n + j] = ljj;
+        for (int i = j + 1; i < n; ++i) {
+            double s = A[i * n + j];
+            for (int k = 0; k < j; ++k) s -= L[i * n + k] * L[j * n + k];
+            L[i * n + j] = s / ljj;
+        }
+    }
+    return 1;
+}
+
+/* Eigenvalues w and eigenvectors (columns of V) of the symmetric A (n x n, destroyed), by cyclic
+ * Jacobi rotations (Rutishauser's formulation; accurate to rounding for symmetric matrices). */
+static int jacobi_eig(double *A, int n, double *w, double *V)
+{
+    double b[MAXP], zz[MAXP];
+    for (int i = 0; i < n; ++i) {
+        for (int j = 0; j < n; ++j) V[i * n + j] = (i == j) ? 1.0 : 0.0;
+        b[i] = w[i] = A[i * n + i];
+        zz[i] = 0.0;
+    }
+    for (int sweep = 0; sweep < 100; ++sweep) {
+        double off = 0.0;
+        for (int p = 0; p < n - 1; ++p)
+            for (int q = p + 1; q < n; ++q) off += fabs(A[p * n + q]);
+        if (off == 0.0) return 0;
+        double tresh = sweep < 3 ? 0.2 * off / (n * n) : 0.0;
+        for (int p = 0; p < n - 1; ++p) {
+            for (int q = p + 1; q < n; ++q) {
+                double apq = A[p * n + q];
+                double g = 100.0 * fabs(apq);
+                if (sweep > 3 && fabs(w[p]) + g == fabs(w[p]) && fabs(w[q]) + g == fabs(w[q])) {
+                    A[p * n + q] = 0.0;
+                    continue;
+                }
+                if (fabs(apq) <= tresh) continue;
+                double h = w[q] - w[p], t;
+                if (fabs(h) + g == fabs(h)) {
+                    t = apq / h;
+                } else {
+                    double theta = 0.5 * h / apq;
+                    t = 1.0 / (fabs(theta) + sqrt(1.0 + theta * theta));
+                    if (theta < 0.0) t = -t;
+                }
+                double c = 1.0 / sqrt(1.0 + t * t), s = t * c, tau = s / (1.0 + c);
+                h = t * apq;
+                zz[p] -= h; zz[q] += h; w[p] -= h; w[q] += h;
+                A[p * n + q] = 0.0;
+#define ROT(a, i, j, k, l) { double g_ = a[(i) * n + (j)], h_ = a[(k) * n + (l)]; \
+    a[(i) * n + (j)] = g_ - s * (h_ + g_ * tau); a[(k) * n + (l)] = h_ + s * (g_ - h_ * tau); }
+                for (int j = 0; j < p; ++j) ROT(A, j, p, j, q)
+                for (int j = p + 1; j < q; ++j) ROT(A, p, j, j, q)
+                for (int j = q + 1; j < n; ++j) ROT(A, p, j, q, j)
+                for (int j = 0; j < n; ++j) ROT(V, j, p, j, q)
+#undef ROT
+            }
+        }
+        for (int p = 0; p < n; ++p) { b[p] += zz[p]; w[p] = b[p]; zz[p] = 0.0; }
+    }
+    return 1;                               /* no convergence */
+}
+
+/* rls.clip_eigenvalues in place: P symmetrised, its eigenvalues clipped to [pmin, pmax]. */
+static int clip_eigenvalues(double *P, int n, double pmin, double pmax)
+{
+    static __thread double S[MAXP * MAXP], L[MAXP * MAXP], V[MAXP * MAXP];
+    double w[MAXP], wc[MAXP];
+    for (int i = 0; i < n; ++i)
+        for (int j = 0; j < n; ++j) S[i * n + j] = 0.5 * (P[i * n + j] + P[j * n + i]);
+    int inside = 1;
+    for (int i = 0; i < n * n; ++i) L[i] = S[i];
+    for (int i = 0; i < n; ++i) L[i * n + i] = S[i * n + i] - pmin;
+    memcpy(V, L, sizeof(double) * n * n);
+    inside = cholesky_ok(V, n, L);
+    if (inside && isfinite(pmax)) {
+        for (int i = 0; i < n * n; ++i) V[i] = -S[i];
+        for (int i = 0; i < n; ++i) V[i * n + i] = pmax - S[i * n + i];
+        inside = cholesky_ok(V, n, L);
+    }
+    if (inside) {
+        memcpy(P, S, sizeof(double) * n * n);
+        return 0;
+    }
+    memcpy(L, S, sizeof(double) * n * n);
+    if (jacobi_eig(L, n, w, V)) return 1;
+    double wmin = w[0], wmax = w[0];
+    for (int i = 1; i < n; ++i) { if (w[i] < wmin) wmin = w[i]; if (w[i] > wmax) wmax = w[i]; }
+    if (wmin >= pmin && wmax <= pmax) {
+        memcpy(P, S, sizeof(double) * n * n);
+        return 0;
+    }
+    for (int k = 0; k < n; ++k) wc[k] = w[k] < pmin ? pmin : (w[k] > pmax ? pmax : w[k]);
+    for (int i = 0; i < n; ++i)
+        for (int j = 0; j < n; ++j) {
+            double q = 0.0;
+            for (int k = 0; k < n; ++k) q += (V[i * n + k] * wc[k]) * V[j * n + k];
+            L[i * n + j] = q;
+        }
+    for (int i = 0; i < n; ++i)
+        for (int j = 0; j < n; ++j) P[i * n + j] = 0.5 * (L[i * n + j] + L[j * n + i]);
+    return 0;
+}
+
+/* rls.rls_update on the full or the active subset (act == NULL: all). */
+static int rls_update(double *theta, double *P, const double *phi_in, double target, int np_,
+                      const int *act, int na, double lam, double pmin, double pmax,
+                      const double *lower, const double *upper, int normalize, int directional)
+{
+    double phi[MAXP], pa[MAXP], Pphi[MAXP];
+    double e = target - dot(phi_in, theta, np_);
+    for (int i = 0; i < np_; ++i) phi[i] = phi_in[i];
+    if (normalize) {
+        double ms = sqrt(1.0 + dot(phi_in, phi_in, np_));
+        for (int i = 0; i < np_; ++i) phi[i] = phi_in[i] / ms;
+        e = e / ms;
+    }
+    for (int i = 0; i < na; ++i) pa[i] = act ? phi[act[i]] : phi[i];
+    for (int i = 0; i < na; ++i) Pphi[i] = dot(P + i * na, pa, na);
+    double r = dot(pa, Pphi, na);
+    double den = (directional ? 1.0 : lam) + r;
+    for (int i = 0; i < na; ++i) {
+        double K = Pphi[i] / den;
+        theta[act ? act[i] : i] += K * e;
+    }
+    if (directional) {
+        if (r > 1e-12) {
+            double eps = lam - (1.0 - lam) / r;
+            double coef = eps / (lam * (1.0 + r));
+            for (int i = 0; i < na; ++i)
+                for (int j = 0; j < na; ++j) P[i * na + j] -= coef * (Pphi[i] * Pphi[j]);
+        }
+    } else {
+        for (int i = 0; i < na; ++i) {
+            double K = Pphi[i] / den;
+            for (int j = 0; j < na; ++j) {
+                P[i * na + j] -= K * Pphi[j];
+                P[i * na + j] /= lam;
+            }
+        }
+    }
+    if (pmin > 0.0 || isfinite(pmax)) {
+        if (clip_eigenvalues(P, na, pmin, pmax)) return 1;
+    } else {
+        for (int i = 0; i < na; ++i)
+            for (int j = i + 1; j < na; ++j) {
+                double a = 0.5 * (P[i * na + j] + P[j * na + i]);
+                P[i * na + j] = P[j * na + i] = a;
+            }
+    }
+    if (lower)
+        for (int i = 0; i < np_; ++i) {
+            if (theta[i] < lower[i]) theta[i] = lower[i];
+            if (theta[i] > upper[i]) theta[i] = upper[i];
+        }
+    return 0;
+}
+
+/* ANFIS regressor (rule-major) of a network at x into out; returns 1 if the firing strengths
+ * vanish. */
+static int anfis_regressor(const anfis_t *a, const double *x, double *out)
+{
+    double W[MAXR], S = 0.0;
+    if (a->P == 0) {
+        W[0] = 1.0;
+        S = 1.0;
+    } else {
+        double mu[MAXR];
+        int base[MAXN], off = 0;
+        for (int p = 0; p < a->P; ++p) {
+            base[p] = off;
+            double xv = x[a->sig[p]];
+            for (int j = 0; j < a->nmf[p]; ++j) {
+                const double *mf = a->mf + 3 * (off + j);
+                mu[off + j] = bell(xv, mf[0], mf[1], mf[2]);
+            }
+            off += a->nmf[p];
+        }
+        for (int r = 0; r < a->R; ++r) {
+            double w = mu[base[0] + a->combos[r * a->P]];
+            for (int p = 1; p < a->P; ++p) w *= mu[base[p] + a->combos[r * a->P + p]];
+            W[r] = w;
+            S += w;
+        }
+        if (!(S > 0.0)) return 1;
+    }
+    double q[MAXN];
+    int nc = a->nc;
+    if (a->order == 0) {
+        q[0] = 1.0;
+    } else {
+        for (int l = 0; l < nc - 1; ++l) q[l] = x[a->cons_idx[l]] * a->cons_scale[l];
+        q[nc - 1] = 1.0;
+    }
+    for (int r = 0; r < a->R; ++r) {
+        double wbar = W[r] / S;
+        for (int l = 0; l < nc; ++l) out[r * nc + l] = a->output_scale * (wbar * q[l]);
+    }
+    return 0;
+}
+
+static void matvec(const double *A, const double *x, int rows, int cols, double *out)
+{
+    for (int i = 0; i < rows; ++i) out[i] = dot(A + i * cols, x, cols);
+}
+
+int nfbc_step(const void *const *kc, double *const *S, double *sc, double y, double r)
+{
+    const double *dv = kc[0];
+    const int *fi = kc[1], *gi = kc[3];
+    const double *fd = kc[2], *gd = kc[4];
+    const int *si = kc[5];
+    const double *sd = kc[6];
+    const int *ao = si + I_COUNT;           /* array offsets */
+    model_t md;
+    model_unpack(dv, fi, fd, gi, gd, &md);
+    const int m = si[I_M], n = si[I_N], N = m + 1, np_ = si[I_NP];
+    const double T = sd[D_T];
+    const int k = (int)sc[C_K], phase = (int)sc[C_PHASE];
+    const int t_idx = k - si[I_NCOMM];
+    const int tracking = phase == 1;
+    if (k == 0 || t_idx == 0 || (tracking && t_idx < 0) || (!tracking && t_idx > 0)) return STEP_BAIL;
+    int k_change = (int)sc[C_KCHANGE];
+    if (tracking && k_change >= 0 && k - k_change <= si[I_NRESTART]) return STEP_BAIL;
+    const int pdim = tracking ? si[I_NACT] : np_;
+    if ((int)sc[C_PDIM] != pdim || np_ > MAXP || n > MAXN) return STEP_BAIL;
+
+    /* work copies: nothing in S changes unless the step succeeds */
+    double xe[MAXN], theta[MAXP], wy[MAXN], wu[MAXN], wr[MAXN], K[MAXN], mem[MAXN + 1];
+    double xi[MAXN], diag[4 * MAXN + 1];
+    static __thread double P[MAXP * MAXP];
+    const int nw = si[I_NW];
+    memcpy(xe, S[S_XE], sizeof(double) * n);
+    memcpy(theta, S[S_THETA], sizeof(double) * np_);
+    memcpy(P, S[S_P], sizeof(double) * pdim * pdim);
+    memcpy(wy, S[S_WY], sizeof(double) * N);
+    memcpy(wu, S[S_WU], sizeof(double) * N);
+    memcpy(wr, S[S_WR], sizeof(double) * si[I_NR]);
+    memcpy(K, S[S_K] + (m - 1) * nw, sizeof(double) * nw);
+    memcpy(mem, S[S_MEM], sizeof(double) * (m + 1));
+    memcpy(diag, S[S_DIAG], sizeof(double) * (4 * m + 1));
+    memcpy(xi, S[S_XI], sizeof(double) * m);
+    double y_prev = sc[C_YPREV], u_prev = sc[C_U], id_level = sc[C_IDLEVEL];
+    int id_quiet = (int)sc[C_IDQUIET];
+
+    /* 2-3. filters and identification */
+    if (si[I_FILTER]) {
+        double tmp[MAXN];
+        const double *Phi = sd + ao[A_PHIY], *G0 = sd + ao[A_G0Y], *G1 = sd + ao[A_G1Y];
+        matvec(Phi, wy, N, N, tmp);
+        for (int i = 0; i < N; ++i) wy[i] = tmp[i] + G0[i] * y_prev + G1[i] * (y - y_prev);
+        Phi = sd + ao[A_PHIU]; G0 = sd + ao[A_G0U];
+        matvec(Phi, wu, N, N, tmp);
+        for (int i = 0; i < N; ++i) wu[i] = tmp[i] + G0[i] * u_prev;
+        int identifying = si[I_IDENTIFY] && (tracking ? si[I_ADAPT_TRACK] : k <= si[I_NEXCITE]);
+        if (identifying && id_quiet == 0) {
+            double v[MAXN + 2], xs[MAXN + 1], phi[MAXP];
+            for (int i = 0; i < N; ++i) v[i] = wy[i];
+            v[N] = 1.0;
+            matvec(sd + ao[A_CMAP], v, m + 1, m + 2, xs);
+            double uf = wu[0], target = xs[m];
+            int nf = si[I_NF];
+            if (si[I_F_ID]) {
+                if (anfis_regressor(&md.fnet, xs, phi)) return STEP_BAIL;
+            } else {
+                target -= sd[D_FKNOWN];
+            }
+            if (si[I_G_ID]) {
+                if (anfis_regressor(&md.gnet, xs, phi + nf)) return STEP_BAIL;
+                for (int i = nf; i < np_; ++i) phi[i] = phi[i] * uf;
+            } else {
+                target -= sd[D_GKNOWN] * uf;
+            }
+            if (tracking && si[I_DETECT]) {
+                double ms = sqrt(1.0 + dot(phi, phi, np_));
+                double e = (target - dot(phi, theta, np_)) / ms;
+                double level = isfinite(id_level) ? id_level : e * e;
+                double bound = sd[D_THR] * sqrt(level) + sd[D_FLOOR];
+                double a = sd[D_ADET];
+                double ee = e * e, bb = bound * bound;
+                id_level = (1.0 - a) * level + a * (ee < bb ? ee : bb);
+                if (fabs(e) > bound && (k_change < 0 || k - k_change > si[I_NHOLDOFF]))
+                    return STEP_BAIL;          /* a change: the restart is the Python path's */
+            }
+            const int *act = (tracking && si[I_ACTIVE]) ? ao + A_COUNT : NULL;
+            int rc = rls_update(theta, P, phi, target, np_, act, pdim,
+                                tracking ? sd[D_TLAM] : sd[D_LAM],
+                                tracking ? sd[D_TPMIN] : sd[D_PMIN],
+                                tracking ? sd[D_TPMAX] : sd[D_PMAX],
+                                si[I_HAS_BOUNDS] ? sd + ao[A_LOWER] : NULL,
+                                si[I_HAS_BOUNDS] ? sd + ao[A_UPPER] : NULL,
+                                si[I_NORMALIZE], tracking ? si[I_DIRECTIONAL] : 0);
+            if (rc) return STEP_BAIL;
+        }
+    }
+    /* 4. observer */
+    const double *theta_obs = (tracking || si[I_OBS_MODEL_COMM]) ? theta : sd + ao[A_PRIOR];
+    if (nfbc_observer_advance(dv, fi, fd, gi, gd, theta_obs, xe, y_prev, y, u_prev, T,
+                              si[I_NSUB], 0))
+        return STEP_BAIL;
+    if (id_quiet > 0) id_quiet -= 1;
+    if (tracking) {
+        int finite = 1;
+        for (int i = 0; i < m; ++i) finite &= isfinite(xi[i]);
+        if (finite) {
+            double xn[MAXN];
+            memcpy(xn, xi, sizeof(double) * m);
+            int rc = nfbc_model_advance(dv, fi, fd, gi, gd, theta, xn, u_prev, T, si[I_NSUB]);
+            int ok = rc == 0;
+            for (int i = 0; i < m; ++i) ok &= fabs(xn[i]) < 1e6;
+            for (int i = 0; i < m; ++i) xi[i] = ok ? xn[i] : NAN;
+        }
+    }
+    /* 5-6. reference and control */
+    double fg[2];
+    int undefined = nfbc_model_last(dv, fi, fd, gi, gd, theta, xe, fg);
+    double u;
+    double Knew[MAXN];
+    memcpy(Knew, K, sizeof(double) * nw);
+    if (t_idx < 0) {
+        u = k < si[I_NEXCITE] ? sd[ao[A_EXC] + k] : 0.0;
+    } else {
+        if (undefined) return STEP_BAIL;
+        const int nr = si[I_NR];
+        const double *ra = sd + ao[A_RA];
+        double jet[2 * MAXN + 2], yd[MAXN + 1];
+        int nj = 0;
+        for (int i = 0; i < nr; ++i) jet[nj++] = wr[i];
+        jet[nj] = sd[D_RGAIN] * r - dot(ra, wr, nr);
+        nj++;
+        while (nj < m + 1) {
+            jet[nj] = -dot(ra, jet + nj - nr, nr);
+            nj++;
+        }
+        for (int i = 0; i <= m; ++i) yd[i] = jet[i];
+        double tmp[MAXN];
+        matvec(sd + ao[A_RPHI], wr, nr, nr, tmp);
+        for (int i = 0; i < nr; ++i) wr[i] = tmp[i] + sd[ao[A_RGAM] + i] * r;
+        double sigma_comp = si[I_EXTENDED] ? sd[D_SGAIN] * xe[m] : 0.0;
+        const int nv = 2 * m + 2;
+        double v[2 * MAXN + 2], z[MAXN], xd[MAXN];
+        for (int i = 0; i < m; ++i) v[i] = xe[i];
+        for (int i = 0; i <= m; ++i) v[m + i] = yd[i];
+        v[nv - 1] = 1.0;
+        matvec(sd + ao[A_FZ], v, m, nv, z);
+        matvec(sd + ao[A_FXD], v, m, nv, xd);
+        double num = dot(sd + ao[A_FNUM], v, nv) - fg[0] - sigma_comp;
+        if (si[I_VSC]) {
+            const double *wc = sd + ao[A_WC];
+            double phi[MAXN], zm = z[m - 1];
+            double s = (2.0 / M_PI) * atan(zm / sd[D_MU]);
+            for (int j = 0; j < nw; ++j) phi[j] = s * wc[j];
+            num -= dot(Knew, phi, nw);
+            double scale = (1.0 * T) * sd[D_GAMMA];
+            for (int j = 0; j < nw; ++j) {
+                Knew[j] += scale * (phi[j] * zm - sd[D_SIGMA] * Knew[j]);
+                if (Knew[j] < sd[D_KMIN]) Knew[j] = sd[D_KMIN];
+                if (Knew[j] > sd[D_KMAX]) Knew[j] = sd[D_KMAX];
+            }
+        }
+        double g = fg[1], gmin = sd[D_GMIN];
+        if (gmin > 0.0 && fabs(g) < gmin) g = g >= 0 ? gmin : -gmin;
+        if (g == 0.0) return STEP_BAIL;
+        u = num / g;
+        for (int i = 0; i < m; ++i) mem[i] = xd[i];
+        mem[m] = u;
+        if (fabs(u) > sd[D_UMAX]) memcpy(Knew, K, sizeof(double) * nw);   /* anti-windup */
+        diag[0] = yd[0];
+        for (int i = 0; i < m; ++i) { diag[1 + i] = z[i]; diag[1 + m + i] = xd[i]; }
+    }
+    if (isfinite(sd[D_UMAX])) {
+        double umax = sd[D_UMAX];
+        u = u < -umax ? -umax : u;
+        u = u > umax ? umax : u;
+    }
+    if (!isfinite(u)) return STEP_BAIL;
+    /* identified diagnostics: known chain, then the identified last equation */
+    for (int i = 0; i < m - 1; ++i) { diag[1 + 2 * m + i] = md.f[i]; diag[1 + 3 * m + i] = md.g[i]; }
+    diag[1 + 2 * m + m - 1] = fg[0];
+    diag[1 + 3 * m + m - 1] = fg[1];
+
+    /* commit */
+    memcpy(S[S_XE], xe, sizeof(double) * n);
+    memcpy(S[S_THETA], theta, sizeof(double) * np_);
+    memcpy(S[S_P], P, sizeof(double) * pdim * pdim);
+    memcpy(S[S_WY], wy, sizeof(double) * N);
+    memcpy(S[S_WU], wu, sizeof(double) * N);
+    memcpy(S[S_WR], wr, sizeof(double) * si[I_NR]);
+    memcpy(S[S_K] + (m - 1) * nw, Knew, sizeof(double) * nw);
+    memcpy(S[S_MEM], mem, sizeof(double) * (m + 1));
+    memcpy(S[S_DIAG], diag, sizeof(double) * (4 * m + 1));
+    memcpy(S[S_XI], xi, sizeof(double) * m);
+    sc[C_U] = u;
+    sc[C_IDLEVEL] = id_level;
+    sc[C_IDQUIET] = id_quiet;
+    return STEP_OK;
+}

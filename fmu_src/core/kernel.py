@@ -22,7 +22,7 @@ import numpy as np
 
 from .structure import Identified
 
-__all__ = ["load", "KernelModel", "compile_kernel"]
+__all__ = ["load", "KernelModel", "FastStep", "compile_kernel"]
 
 _SRC = Path(__file__).with_name("_kernel.c")
 _PREBUILT = Path(__file__).with_name("_kernel.so")
@@ -87,6 +87,8 @@ def _bind(lib):
     lib.nfbc_model_advance.restype = I
     lib.nfbc_model_last.argtypes = [P, P, P, P, P, P, P, P]
     lib.nfbc_model_last.restype = I
+    lib.nfbc_step.argtypes = [P, P, P, D, D]
+    lib.nfbc_step.restype = I
     return lib
 
 
@@ -161,3 +163,140 @@ class KernelModel:
         """``(f_hat_m(x), g_hat_m(x))`` (g clipped to its bounds)."""
         self.lib.nfbc_model_last(*self._ptrs, theta.ctypes.data, x.ctypes.data, self._fg.ctypes.data)
         return float(self._fg[0]), float(self._fg[1])
+
+
+# ---- the whole step ---------------------------------------------------------------------------
+# Layouts shared with _kernel.c (enums there, same order).
+_INTS = ("m", "n", "nsub", "n_comm", "n_excite", "n_params", "nf", "n_act", "n_ref", "n_w",
+         "identify", "filter", "adapt_tracking", "normalize", "directional", "detect", "vsc",
+         "extended", "obs_model_comm", "has_bounds", "n_holdoff", "n_restart", "f_identified",
+         "g_identified", "has_active")
+_DOUBLES = ("T", "lam", "p_min", "p_max", "track_lam", "track_p_min", "track_p_max",
+            "threshold", "floor", "a_det", "ref_gain", "mu", "Gamma", "sigma", "K_min", "K_max",
+            "g_min", "sigma_gain", "u_max", "f_known", "g_known")
+_ARRAYS = ("Phi_y", "G0_y", "G1_y", "Phi_u", "G0_u", "C", "lower", "upper", "ref_a", "ref_Phi",
+           "ref_Gam", "form_z", "form_xd", "form_num", "w_const", "theta_prior", "excitation")
+_SCALARS = ("k", "y_prev", "u", "id_level", "id_quiet", "k_change", "phase", "p_dim")
+
+
+class FastStep:
+    """The controller's whole ordinary step in one call of the kernel (``nfbc_step``).
+
+    For a configuration that :meth:`applies` (filter identification of the last equation of a
+    known chain, analytic derivatives, constant VSC weights at the last step), the kernel does a
+    sample's work -- filters, change test, RLS with its eigenvalue bounds, observer, identified
+    system, reference, control law and adaptive bound -- on the state's own arrays, and commits
+    only when it succeeds. What it does not cover it declines without touching the state (the
+    first sample, the start of tracking, a detected change and the restart after it, a sensor
+    fault, any numerical failure); :meth:`Controller.step` then takes its numpy path, which is
+    the reference (tests/core/test_kernel.py: the two paths agree to 1e-12 rad over the paper
+    scenarios).
+
+    Parameters
+    ----------
+    ctrl : Controller
+        The controller whose derived constants are packed (once).
+    """
+
+    def __init__(self, ctrl, km: "KernelModel"):
+        cfg, m = ctrl.config, ctrl.m
+        mdl, act = ctrl.models[0], ctrl.active[0]
+        bs = ctrl.backstepping
+        s = cfg.structure
+        f, g = s.f[m - 1], s.g[m - 1]
+        ints = dict(
+            m=m, n=ctrl.observer.n, nsub=cfg.observer_substeps, n_comm=ctrl.n_comm,
+            n_excite=ctrl.n_excite, n_params=mdl.n_params, nf=mdl.nf,
+            n_act=mdl.n_params if act is None else len(act), n_ref=cfg.ref_order,
+            n_w=ctrl.n_w, identify=int(cfg.identify), filter=int(ctrl.C is not None),
+            adapt_tracking=int(cfg.track_adapt != "none"), normalize=int(cfg.rls_normalize),
+            directional=int(cfg.track_forgetting == "directional"),
+            detect=int(ctrl.detector is not None), vsc=int(bool(bs.vsc_mask[m - 1])),
+            extended=int(cfg.extended), obs_model_comm=int(cfg.observer_model_while_commissioning),
+            has_bounds=int(mdl.has_bounds), n_holdoff=getattr(ctrl, "n_holdoff", 0),
+            n_restart=getattr(ctrl, "n_restart", 0),
+            f_identified=int(mdl.f_net is not None), g_identified=int(mdl.g_net is not None),
+            has_active=int(act is not None))
+        det = ctrl.detector
+        dbl = dict(
+            T=cfg.T, lam=cfg.lam, p_min=cfg.p_min, p_max=cfg.p_max, track_lam=cfg.track_lam,
+            track_p_min=cfg.track_p_min, track_p_max=cfg.track_p_max,
+            threshold=det.threshold if det else 0.0, floor=det.floor if det else 0.0,
+            a_det=det.a if det else 0.0, ref_gain=ctrl.reference.gain,
+            mu=bs.gains.mu[m - 1], Gamma=bs.gains.Gamma[m - 1], sigma=bs.gains.sigma[m - 1],
+            K_min=bs.gains.K_min, K_max=bs.gains.K_max, g_min=bs.gains.g_min,
+            sigma_gain=ctrl.sigma_gain, u_max=cfg.u_max,
+            f_known=0.0 if isinstance(f, Identified) else f.value,
+            g_known=0.0 if isinstance(g, Identified) else g.value)
+        N = m + 1
+        svf_y, svf_u = (ctrl.svf_y, ctrl.svf_u) if ctrl.C is not None else (None, None)
+        z = np.zeros
+        exc = np.array([ctrl.excitation(k * cfg.T) for k in range(ctrl.n_excite)], float)
+        arrays = dict(
+            Phi_y=svf_y.Phi if svf_y else z((N, N)), G0_y=svf_y.G0 if svf_y else z(N),
+            G1_y=svf_y.G1 if svf_y else z(N), Phi_u=svf_u.Phi if svf_u else z((N, N)),
+            G0_u=svf_u.G0 if svf_u else z(N), C=ctrl.C if ctrl.C is not None else z((N, N + 1)),
+            lower=mdl.lower, upper=mdl.upper, ref_a=ctrl.reference.a, ref_Phi=ctrl.reference.Phi,
+            ref_Gam=ctrl.reference.Gam, form_z=bs.form_z, form_xd=bs.form_xd,
+            form_num=bs.form_num, w_const=bs.const_w, theta_prior=ctrl.theta_prior[0],
+            excitation=exc)
+        sd = [float(dbl[k]) for k in _DOUBLES]
+        offsets = []
+        for name in _ARRAYS:
+            offsets.append(len(sd))
+            sd.extend(np.ravel(np.asarray(arrays[name], float)).tolist())
+        si = [int(ints[k]) for k in _INTS] + offsets
+        si += [int(i) for i in (act if act is not None else [])]
+        self.si = np.array(si, dtype=np.intc)
+        self.sd = np.array(sd, dtype=float)
+        self.km = km
+        self.consts = np.array([km.dv.ctypes.data, km.fi.ctypes.data, km.fd.ctypes.data,
+                                km.gi.ctypes.data, km.gd.ctypes.data, self.si.ctypes.data,
+                                self.sd.ctypes.data], dtype=np.uintp)
+        self.sc = np.zeros(len(_SCALARS))
+        self._fn = km.lib.nfbc_step
+        self._c, self._sc = self.consts.ctypes.data, self.sc.ctypes.data
+        self._p_dim = {0: ints["n_params"], 1: ints["n_act"]}
+        self._cached = None
+        self._table = None
+        self._t_addr = 0
+
+    @staticmethod
+    def applies(ctrl) -> bool:
+        """Configurations the one-call step covers (others run the numpy path every sample)."""
+        cfg, bs = ctrl.config, ctrl.backstepping
+        return (ctrl.kernel is not None and ctrl.exact is None and bs.analytic
+                and bs.const_w is not None and (ctrl.C is not None or not cfg.identify)
+                and len(ctrl.models) == 1 and ctrl.models[0].n_params <= 64
+                and ctrl.n_excite <= ctrl.n_comm)
+
+    def _arrays(self, state):
+        return (state.xe, state.theta[0], state.P[0], state.wy, state.wu, state.wr, state.K,
+                state.mem, state.diag, state.xi)
+
+    def step(self, state, y: float, r: float) -> float | None:
+        """``u_k`` with ``state`` advanced in place, or None (declined; ``state`` untouched)."""
+        c = self._cached
+        if (c is None or state.xe is not c[0] or state.theta[0] is not c[1] or state.P[0] is not c[2]
+                or state.wy is not c[3] or state.wu is not c[4] or state.wr is not c[5]
+                or state.K is not c[6] or state.mem is not c[7] or state.diag is not c[8]
+                or state.xi is not c[9]):
+            arrs = self._arrays(state)
+            if not all(a.flags.c_contiguous and a.dtype == np.float64 for a in arrs):
+                return None
+            self._cached = arrs
+            self._table = np.array([a.ctypes.data for a in arrs], dtype=np.uintp)
+            self._t_addr = self._table.ctypes.data
+            self._pd = arrs[2].shape[0]
+        sc = self.sc
+        sc[0], sc[1], sc[2], sc[3] = state.k, state.y_prev, state.u, state.id_level
+        sc[4], sc[5], sc[6], sc[7] = state.id_quiet, state.k_change, state.phase, self._pd
+        if self._fn(self._c, self._t_addr, self._sc, y, r):
+            return None
+        u = float(sc[2])
+        state.id_level, state.id_quiet = float(sc[3]), int(sc[4])
+        state.u, state.y_prev, state.y_raw = u, y, y
+        state.missing = state.frozen = 0
+        state.sensor_ok = 1.0
+        state.k += 1
+        return u

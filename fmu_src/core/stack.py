@@ -30,7 +30,7 @@ from .errors import ConfigError, ControllerError, check
 from .excitation import Excitation
 from .identifier import (ChangeDetector, EquationModel, chain_map, equation_models,
                          filter_transient_basis)
-from .kernel import KernelModel
+from .kernel import FastStep, KernelModel
 from .kernel import load as load_kernel
 from .observer import Observer
 from .reference import Reference
@@ -228,6 +228,7 @@ class Controller:
                 self.kernel = KernelModel(lib, s, self.models[0], self.observer.gain,
                                           self.observer.jac_inv)
         self._change_detection_setup()
+        self.fast = FastStep(self, self.kernel) if FastStep.applies(self) else None
         # diag layout: y_d | z (m) | x_d (m) | f_hat (m) | g_hat (m)
         self._diag_len = 1 + 4 * m
 
@@ -318,6 +319,19 @@ class Controller:
                 raise ControllerError(
                     f"measurement y missing (NaN) for {state.missing + 1} consecutive samples at "
                     f"t={self.time(state):.4f} s (max_missing={self.config.max_missing})")
+        fast = self.fast
+        if fast is not None and y == y and y != state.y_raw and state.k > 0:
+            t_idx = state.k - self.n_comm
+            r = 0.0
+            if t_idx > 0:
+                if self.config.ref_source == "external":
+                    r = math.nan if y_ref is None else float(y_ref)
+                else:
+                    r = self.reference.square(t_idx)
+            if r == r:                           # an invalid reference: the numpy path says why
+                u = fast.step(state, y, r)
+                if u is not None:
+                    return u
         with np.errstate(all="ignore"):         # non-finite results are detected and reported
             return self._step(state, y, y_ref)
 

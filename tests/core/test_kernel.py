@@ -7,7 +7,7 @@ from fmu_src.core import kernel
 from fmu_src.core.configs import default_config
 from fmu_src.core.config_file import load_config
 from fmu_src.core.configs import DEFAULT_CONFIG_FILE
-from fmu_src.core.stack import Controller
+from fmu_src.core.stack import Controller, ControllerState
 
 REFERENCE = np.load(__import__("pathlib").Path(__file__).with_name("data") / "reference_trajectories.npz")
 
@@ -44,3 +44,91 @@ def test_numpy_path_reproduces_the_recorded_trajectory():
     r = simulate("a", ctrl_cfg, stop_time=15.0, use_kernel=False)
     n = len(r["y"])
     assert np.max(np.abs(r["y"] - REFERENCE["a_y"][:n])) <= 1e-12
+
+
+# ---- the whole step in one kernel call (kernel.FastStep) ----------------------------------------
+
+def _dc_config():
+    return load_config(DEFAULT_CONFIG_FILE.parent / "dc_motor_arm.toml")
+
+
+@needs_kernel
+def test_one_call_step_covers_the_ordinary_samples(monkeypatch):
+    """Only the first sample and the start of tracking take the numpy path in scenario (b)."""
+    calls = []
+    original = Controller._step
+    monkeypatch.setattr(Controller, "_step", lambda self, *a: calls.append(a[0].k) or original(self, *a))
+    ctrl = Controller(default_config())
+    assert ctrl.fast is not None
+    state = ctrl.initial_state()
+    for y in REFERENCE["b_y"][:1500]:
+        ctrl.step(state, float(y))
+    assert calls == [0, ctrl.n_comm]
+
+
+@needs_kernel
+def test_one_call_step_equals_the_numpy_path_for_the_dc_motor_arm():
+    """m = 3, other networks and a payload step (restart on the numpy path in between)."""
+    cfg = _dc_config()
+    fast = simulate("dc", cfg, stop_time=20.0)
+    ref = simulate("dc", cfg, stop_time=20.0, use_kernel=False)
+    assert fast["status"] == ref["status"] == "ok"
+    assert np.max(np.abs(fast["y"] - ref["y"])) <= 1e-12
+    assert np.max(np.abs(fast["u"] - ref["u"])) <= 1e-9 * max(1.0, np.max(np.abs(ref["u"])))
+
+
+@needs_kernel
+def test_one_call_step_equals_the_numpy_step_from_the_same_state():
+    """One sample from the same state, kernel vs numpy path, while commissioning (26 adapting
+    consequents, exponential forgetting, clipping at p_max), settling and tracking (6 adapting,
+    directional forgetting, clipping at p_min): every field agrees to rounding."""
+    cfg = default_config()
+    fast, ref = Controller(cfg), Controller(cfg, use_kernel=False)
+    state = ref.initial_state()
+    ks = set(range(1, 30)) | set(range(795, 805)) | set(range(995, 1000)) | set(range(1001, 1030))
+    for k, y in enumerate(REFERENCE["b_y"][:1030]):
+        y = float(y)
+        if k in ks:
+            sf, sr = state.copy(), state.copy()
+            uf, ur = fast.step(sf, y), ref.step(sr, y)
+            assert uf == pytest.approx(ur, rel=1e-12, abs=1e-14), f"k={k}"
+            # rounding is relative to each array's size (sums with cancellation, e.g. the filters'
+            # Phi @ w; Jacobi vs LAPACK eigenvectors in the clipping of P), not to each entry
+            for name in ("xe", "wy", "wu", "wr", "K", "mem", "xi", "diag", "theta", "P"):
+                a, b = getattr(sf, name), getattr(sr, name)
+                a, b = (a[0], b[0]) if name in ("theta", "P") else (a, b)
+                scale = np.nanmax(np.abs(b)) if np.any(np.isfinite(b)) else 0.0
+                np.testing.assert_allclose(a, b, rtol=0, atol=1e-12 * scale, equal_nan=True,
+                                           err_msg=f"{name} at k={k}")
+            assert (sf.k, sf.phase, sf.id_quiet, sf.sensor_ok, sf.y_raw) == \
+                (sr.k, sr.phase, sr.id_quiet, sr.sensor_ok, sr.y_raw)
+            assert sf.id_level == pytest.approx(sr.id_level, rel=1e-12, nan_ok=True)
+        ref.step(state, y)
+
+
+@needs_kernel
+def test_a_declined_step_leaves_the_state_untouched():
+    """The kernel commits only a step it completes: here the observer fails (non-finite state)."""
+    ctrl = Controller(default_config())
+    state = ctrl.initial_state()
+    for y in REFERENCE["b_y"][:1200]:
+        ctrl.step(state, float(y))
+    state.xe[1] = 1e308                       # makes the observer overflow within the sample
+    before = state.to_bytes()
+    assert ctrl.fast.step(state, float(REFERENCE["b_y"][1200]), ctrl.reference.square(200)) is None
+    assert state.to_bytes() == before
+
+
+@needs_kernel
+def test_restored_state_continues_exactly():
+    """A state copied mid-run (FMU get/set state) continues as the original: the kernel follows
+    the arrays of whichever state it is given."""
+    ctrl = Controller(default_config())
+    state = ctrl.initial_state()
+    ys = REFERENCE["b_y"]
+    for y in ys[:1100]:
+        ctrl.step(state, float(y))
+    saved = ControllerState.from_bytes(state.to_bytes())
+    first = [ctrl.step(state, float(y)) for y in ys[1100:1300]]
+    again = [ctrl.step(saved, float(y)) for y in ys[1100:1300]]
+    assert first == again
