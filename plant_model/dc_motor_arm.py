@@ -112,13 +112,14 @@ def step(x, u: float, h: float, p: DcMotorArmParams, substeps: int = 10) -> np.n
     if not (h > 0.0 and math.isfinite(h)):
         raise ValueError(f"step size h={h!r}: must be finite and > 0")
     x = np.asarray(x, dtype=float)
-    if not np.all(np.isfinite(x)) or not math.isfinite(u):
-        raise ValueError(f"plant state {x!r} or input u={u!r} is not finite")
     if x.shape != (3,):
         return step_python(x, u, h, p, substeps)
+    values = x.tolist()
+    if not (all(map(math.isfinite, values)) and math.isfinite(u)):
+        raise ValueError(f"plant state {x!r} or input u={u!r} is not finite")
     if _last_coefficients[0] is not p:
         _last_coefficients[:] = [p, _Coefficients(*_coefficients(p))]
-    state = _State(*x.tolist())
+    state = _State(*values)
     lib.nfbc_dc_motor_arm_step(_last_coefficients[1], state, float(u), float(h), substeps)
     return np.array(state[:])
 

@@ -182,12 +182,20 @@ def step(x, u: float, h: float, p: FlexibleJointParams, substeps: int = 20) -> n
     lib = _native.library()
     if lib is None or type(substeps) is not int or substeps > _INT_MAX:
         return step_python(x, u, h, p, substeps)
-    x = _checked(x, u, h, substeps)
+    # the checks of _checked(), in its order, with plain floats for the state
+    if not (h > 0.0 and math.isfinite(h)):
+        raise ValueError(f"step size h={h!r}: must be finite and > 0")
+    if substeps < 1:
+        raise ValueError(f"substeps={substeps!r}: must be >= 1")
+    x = np.asarray(x, dtype=float)
     if x.shape != (4,):  # what the reference refuses when it unpacks the state
         return step_python(x, u, h, p, substeps)
+    values = x.tolist()
+    if not (all(map(math.isfinite, values)) and math.isfinite(u)):
+        raise ValueError(f"plant state {x!r} or input u={u!r} is not finite")
     if _last_coefficients[0] is not p:
         _last_coefficients[:] = [p, _Coefficients(*_coefficients(p))]
-    state = _State(*x.tolist())
+    state = _State(*values)
     lib.nfbc_flexible_joint_step(_last_coefficients[1], state, float(u), float(h), substeps)
     return np.array(state[:])
 

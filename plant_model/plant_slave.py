@@ -3,6 +3,12 @@
 A plant slave names its parameter dataclass, the names of its parameters, which of them are tunable
 and its integrator ``step(x, u, h, params, substeps)``; it registers its own variables. Its derived
 outputs may cache on ``self._cache``, which is cleared whenever the state or parameters may change.
+
+Each name of ``parameter_names`` is a :class:`_Parameter` attribute of the class: a plain value whose
+every assignment (through fmi2SetReal, a state restore or Python) marks the parameters dirty, so that
+a step compares the attributes with the parameters in use only after an assignment, instead of
+reading every parameter in every step. Which changes are accepted is unchanged: a tunable value takes
+effect in the next step, validated; a fixed one makes every later step fail.
 """
 from __future__ import annotations
 
@@ -15,6 +21,35 @@ from fmu_src.fmi_support import ProjectSlave
 __all__ = ["PlantSlave"]
 
 
+class _Parameter:
+    """Class attribute holding one plant parameter per instance; assigning it sets ``_params_dirty``.
+
+    Parameters
+    ----------
+    name : str
+        The parameter's name (an attribute of the slave and a field of its ``params_type``).
+    """
+
+    __slots__ = ("name", "key")
+
+    def __init__(self, name: str):
+        self.name = name
+        self.key = f"_parameter_{name}"
+
+    def __get__(self, obj, owner=None):
+        if obj is None:
+            return self
+        try:
+            return obj.__dict__[self.key]
+        except KeyError:
+            raise AttributeError(f"plant parameter {self.name} is not set") from None
+
+    def __set__(self, obj, value) -> None:
+        d = obj.__dict__
+        d[self.key] = value
+        d["_params_dirty"] = True
+
+
 class PlantSlave(ProjectSlave):
     """Base of the plant FMUs: ``x``, ``u``, ``x0``, ``substeps`` and the parameters as attributes."""
 
@@ -22,12 +57,19 @@ class PlantSlave(ProjectSlave):
     parameter_names: tuple[str, ...] = ()
     tunable_names: frozenset = frozenset()
 
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        for name in cls.parameter_names:
+            if not isinstance(cls.__dict__.get(name), _Parameter):
+                setattr(cls, name, _Parameter(name))
+
     @staticmethod
     def integrate(x, u, h, p, substeps):
         raise NotImplementedError
 
     def initialize(self):
         self._p = self._params()
+        self._params_dirty = False
         substeps = self.substeps
         if isinstance(substeps, bool) or int(substeps) != substeps or substeps < 1:
             raise ValueError(f"plant parameter substeps={substeps!r}: must be an integer >= 1")
@@ -41,23 +83,28 @@ class PlantSlave(ProjectSlave):
 
     def advance(self, t, h):
         p = self._p
-        changed = [n for n in self.parameter_names if getattr(self, n) != getattr(p, n)]
-        if changed:
-            fixed = [n for n in changed if n not in self.tunable_names]
-            if fixed:
-                raise ValueError(f"plant parameter {fixed[0]}={getattr(self, fixed[0])!r}: is "
-                                 f"fixed, it cannot change after initialization")
-            p = self._params()
+        dirty = self._params_dirty
+        if dirty:  # a parameter was assigned since the last step: compare them all
+            changed = [n for n in self.parameter_names if getattr(self, n) != getattr(p, n)]
+            if changed:
+                fixed = [n for n in changed if n not in self.tunable_names]
+                if fixed:
+                    raise ValueError(f"plant parameter {fixed[0]}={getattr(self, fixed[0])!r}: "
+                                     f"is fixed, it cannot change after initialization")
+                p = self._params()
         u = float(self.u)
         if not math.isfinite(u):
             raise ValueError(f"input u={u!r} is not finite")
         x = self.integrate(self.x, u, h, p, self.substeps)
-        if not np.all(np.isfinite(x)):
+        if not all(map(math.isfinite, x.tolist())):
             raise FloatingPointError(f"the plant state became non-finite: {x!r}")
         self.x, self._p = x, p
+        if dirty:
+            self._params_dirty = False
 
     def after_restore(self):
         self._p = self._params()
+        self._params_dirty = False
         self._cache = None
 
     def _params(self):
