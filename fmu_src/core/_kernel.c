@@ -287,55 +287,140 @@ static int cholesky_ok(const double *A, int n, double *L)
     return 1;
 }
 
-/* Eigenvalues w and eigenvectors (columns of V) of the symmetric A (n x n, destroyed), by cyclic
- * Jacobi rotations (Rutishauser's formulation; accurate to rounding for symmetric matrices). */
-static int jacobi_eig(double *A, int n, double *w, double *V)
+/* Eigenvalues w and eigenvectors (columns of V) of the symmetric A (n x n, row-major; destroyed),
+ * by Householder reduction to tridiagonal form and the implicit QL algorithm (the EISPACK routines
+ * tred2 and tql2; Wilkinson and Reinsch, Handbook for Automatic Computation II, 1971). Returns 1
+ * if QL does not converge. */
+static int symmetric_eig(double *A, int n, double *w, double *V)
 {
-    double b[MAXP], zz[MAXP];
-    for (int i = 0; i < n; ++i) {
-        for (int j = 0; j < n; ++j) V[i * n + j] = (i == j) ? 1.0 : 0.0;
-        b[i] = w[i] = A[i * n + i];
-        zz[i] = 0.0;
-    }
-    for (int sweep = 0; sweep < 100; ++sweep) {
-        double off = 0.0;
-        for (int p = 0; p < n - 1; ++p)
-            for (int q = p + 1; q < n; ++q) off += fabs(A[p * n + q]);
-        if (off == 0.0) return 0;
-        double tresh = sweep < 3 ? 0.2 * off / (n * n) : 0.0;
-        for (int p = 0; p < n - 1; ++p) {
-            for (int q = p + 1; q < n; ++q) {
-                double apq = A[p * n + q];
-                double g = 100.0 * fabs(apq);
-                if (sweep > 3 && fabs(w[p]) + g == fabs(w[p]) && fabs(w[q]) + g == fabs(w[q])) {
-                    A[p * n + q] = 0.0;
-                    continue;
+    double e[MAXP], *d = w;
+#define VV(i, j) V[(i) * n + (j)]
+    memcpy(V, A, sizeof(double) * n * n);
+    for (int j = 0; j < n; ++j) d[j] = VV(n - 1, j);
+    /* tred2: Householder tridiagonalisation, accumulating the transformations in V */
+    for (int i = n - 1; i > 0; --i) {
+        double scale = 0.0, h = 0.0;
+        for (int k = 0; k < i; ++k) scale += fabs(d[k]);
+        if (scale == 0.0) {
+            e[i] = d[i - 1];
+            for (int j = 0; j < i; ++j) {
+                d[j] = VV(i - 1, j);
+                VV(i, j) = 0.0;
+                VV(j, i) = 0.0;
+            }
+        } else {
+            for (int k = 0; k < i; ++k) {
+                d[k] /= scale;
+                h += d[k] * d[k];
+            }
+            double f = d[i - 1], g = sqrt(h);
+            if (f > 0) g = -g;
+            e[i] = scale * g;
+            h = h - f * g;
+            d[i - 1] = f - g;
+            for (int j = 0; j < i; ++j) e[j] = 0.0;
+            for (int j = 0; j < i; ++j) {
+                f = d[j];
+                VV(j, i) = f;
+                g = e[j] + VV(j, j) * f;
+                for (int k = j + 1; k <= i - 1; ++k) {
+                    g += VV(k, j) * d[k];
+                    e[k] += VV(k, j) * f;
                 }
-                if (fabs(apq) <= tresh) continue;
-                double h = w[q] - w[p], t;
-                if (fabs(h) + g == fabs(h)) {
-                    t = apq / h;
-                } else {
-                    double theta = 0.5 * h / apq;
-                    t = 1.0 / (fabs(theta) + sqrt(1.0 + theta * theta));
-                    if (theta < 0.0) t = -t;
-                }
-                double c = 1.0 / sqrt(1.0 + t * t), s = t * c, tau = s / (1.0 + c);
-                h = t * apq;
-                zz[p] -= h; zz[q] += h; w[p] -= h; w[q] += h;
-                A[p * n + q] = 0.0;
-#define ROT(a, i, j, k, l) { double g_ = a[(i) * n + (j)], h_ = a[(k) * n + (l)]; \
-    a[(i) * n + (j)] = g_ - s * (h_ + g_ * tau); a[(k) * n + (l)] = h_ + s * (g_ - h_ * tau); }
-                for (int j = 0; j < p; ++j) ROT(A, j, p, j, q)
-                for (int j = p + 1; j < q; ++j) ROT(A, p, j, j, q)
-                for (int j = q + 1; j < n; ++j) ROT(A, p, j, q, j)
-                for (int j = 0; j < n; ++j) ROT(V, j, p, j, q)
-#undef ROT
+                e[j] = g;
+            }
+            f = 0.0;
+            for (int j = 0; j < i; ++j) {
+                e[j] /= h;
+                f += e[j] * d[j];
+            }
+            double hh = f / (h + h);
+            for (int j = 0; j < i; ++j) e[j] -= hh * d[j];
+            for (int j = 0; j < i; ++j) {
+                f = d[j];
+                g = e[j];
+                for (int k = j; k <= i - 1; ++k) VV(k, j) -= (f * e[k] + g * d[k]);
+                d[j] = VV(i - 1, j);
+                VV(i, j) = 0.0;
             }
         }
-        for (int p = 0; p < n; ++p) { b[p] += zz[p]; w[p] = b[p]; zz[p] = 0.0; }
+        d[i] = h;
     }
-    return 1;                               /* no convergence */
+    for (int i = 0; i < n - 1; ++i) {
+        VV(n - 1, i) = VV(i, i);
+        VV(i, i) = 1.0;
+        double h = d[i + 1];
+        if (h != 0.0) {
+            for (int k = 0; k <= i; ++k) d[k] = VV(k, i + 1) / h;
+            for (int j = 0; j <= i; ++j) {
+                double g = 0.0;
+                for (int k = 0; k <= i; ++k) g += VV(k, i + 1) * VV(k, j);
+                for (int k = 0; k <= i; ++k) VV(k, j) -= g * d[k];
+            }
+        }
+        for (int k = 0; k <= i; ++k) VV(k, i + 1) = 0.0;
+    }
+    for (int j = 0; j < n; ++j) {
+        d[j] = VV(n - 1, j);
+        VV(n - 1, j) = 0.0;
+    }
+    VV(n - 1, n - 1) = 1.0;
+    e[0] = 0.0;
+    /* tql2: implicit QL on the tridiagonal (d, e), rotations applied to V */
+    for (int i = 1; i < n; ++i) e[i - 1] = e[i];
+    e[n - 1] = 0.0;
+    double f = 0.0, tst1 = 0.0;
+    const double eps = 2.220446049250313e-16;
+    for (int l = 0; l < n; ++l) {
+        double t = fabs(d[l]) + fabs(e[l]);
+        if (t > tst1) tst1 = t;
+        int mm = l;
+        while (mm < n - 1 && !(fabs(e[mm]) <= eps * tst1)) ++mm;
+        if (mm > l) {
+            int iter = 0;
+            do {
+                if (++iter > 60) return 1;
+                double g = d[l];
+                double p = (d[l + 1] - g) / (2.0 * e[l]);
+                double r = hypot(p, 1.0);
+                if (p < 0) r = -r;
+                d[l] = e[l] / (p + r);
+                d[l + 1] = e[l] * (p + r);
+                double dl1 = d[l + 1];
+                double h = g - d[l];
+                for (int i = l + 2; i < n; ++i) d[i] -= h;
+                f += h;
+                p = d[mm];
+                double c = 1.0, c2 = 1.0, c3 = 1.0, el1 = e[l + 1], s = 0.0, s2 = 0.0;
+                for (int i = mm - 1; i >= l; --i) {
+                    c3 = c2;
+                    c2 = c;
+                    s2 = s;
+                    g = c * e[i];
+                    h = c * p;
+                    r = hypot(p, e[i]);
+                    e[i + 1] = s * r;
+                    s = e[i] / r;
+                    c = p / r;
+                    p = c * d[i] - s * g;
+                    d[i + 1] = h + s * (c * g + s * d[i]);
+                    for (int k = 0; k < n; ++k) {
+                        h = VV(k, i + 1);
+                        VV(k, i + 1) = s * VV(k, i) + c * h;
+                        VV(k, i) = c * VV(k, i) - s * h;
+                    }
+                }
+                p = -s * s2 * c3 * el1 * e[l] / dl1;
+                e[l] = s * p;
+                d[l] = c * p;
+            } while (fabs(e[l]) > eps * tst1);
+        }
+        d[l] = d[l] + f;
+        e[l] = 0.0;
+    }
+#undef VV
+    for (int i = 0; i < n; ++i) if (!isfinite(w[i])) return 1;
+    return 0;
 }
 
 /* rls.clip_eigenvalues in place: P symmetrised, its eigenvalues clipped to [pmin, pmax]. */
@@ -360,23 +445,35 @@ static int clip_eigenvalues(double *P, int n, double pmin, double pmax)
         return 0;
     }
     memcpy(L, S, sizeof(double) * n * n);
-    if (jacobi_eig(L, n, w, V)) return 1;
+    if (symmetric_eig(L, n, w, V)) return 1;
     double wmin = w[0], wmax = w[0];
     for (int i = 1; i < n; ++i) { if (w[i] < wmin) wmin = w[i]; if (w[i] > wmax) wmax = w[i]; }
     if (wmin >= pmin && wmax <= pmax) {
         memcpy(P, S, sizeof(double) * n * n);
         return 0;
     }
-    for (int k = 0; k < n; ++k) wc[k] = w[k] < pmin ? pmin : (w[k] > pmax ? pmax : w[k]);
+    /* S moved along the eigenvectors whose eigenvalues leave the bounds only */
+    int idx[MAXP], nc = 0;
+    for (int k = 0; k < n; ++k) {
+        double c = w[k] < pmin ? pmin : (w[k] > pmax ? pmax : w[k]);
+        if (c != w[k]) { wc[nc] = c - w[k]; idx[nc++] = k; }
+    }
     for (int i = 0; i < n; ++i)
         for (int j = 0; j < n; ++j) {
             double q = 0.0;
-            for (int k = 0; k < n; ++k) q += (V[i * n + k] * wc[k]) * V[j * n + k];
-            L[i * n + j] = q;
+            for (int c = 0; c < nc; ++c) q += (V[i * n + idx[c]] * wc[c]) * V[j * n + idx[c]];
+            L[i * n + j] = S[i * n + j] + q;
         }
     for (int i = 0; i < n; ++i)
         for (int j = 0; j < n; ++j) P[i * n + j] = 0.5 * (L[i * n + j] + L[j * n + i]);
     return 0;
+}
+
+/* Exported for tests: clip_eigenvalues on a copy-free n x n P (n <= MAXP). */
+int nfbc_clip_eigenvalues(double *P, int n, double pmin, double pmax)
+{
+    if (n < 1 || n > MAXP) return 1;
+    return clip_eigenvalues(P, n, pmin, pmax);
 }
 
 /* rls.rls_update on the full or the active subset (act == NULL: all). */

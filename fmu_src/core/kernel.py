@@ -87,6 +87,8 @@ def _bind(lib):
     lib.nfbc_model_advance.restype = I
     lib.nfbc_model_last.argtypes = [P, P, P, P, P, P, P, P]
     lib.nfbc_model_last.restype = I
+    lib.nfbc_clip_eigenvalues.argtypes = [P, I, D, D]
+    lib.nfbc_clip_eigenvalues.restype = I
     lib.nfbc_step.argtypes = [P, P, P, D, D]
     lib.nfbc_step.restype = I
     return lib

@@ -66,8 +66,13 @@ def clip_eigenvalues(P: np.ndarray, p_min: float, p_max: float) -> np.ndarray:
     w, V = np.linalg.eigh(S)
     if w[0] >= p_min and w[-1] <= p_max:
         return S
-    w = np.clip(w, p_min, p_max)
-    Q = (V * w) @ V.T
+    # S moved along the eigenvectors whose eigenvalues leave the bounds only: the directions
+    # within the bounds keep their information exactly (a full V diag(w) V' reconstruction would
+    # add rounding of the largest eigenvalue, up to p_max / p_min times the smallest, to all)
+    shift = np.clip(w, p_min, p_max) - w
+    out = shift != 0.0
+    Vo = V[:, out]
+    Q = S + (Vo * shift[out]) @ Vo.T
     return 0.5 * (Q + Q.T)
 
 

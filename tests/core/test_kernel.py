@@ -93,7 +93,7 @@ def test_one_call_step_equals_the_numpy_step_from_the_same_state():
             uf, ur = fast.step(sf, y), ref.step(sr, y)
             assert uf == pytest.approx(ur, rel=1e-12, abs=1e-14), f"k={k}"
             # rounding is relative to each array's size (sums with cancellation, e.g. the filters'
-            # Phi @ w; Jacobi vs LAPACK eigenvectors in the clipping of P), not to each entry
+            # Phi @ w; EISPACK-style vs LAPACK eigenvectors in the clipping of P), not to each entry
             for name in ("xe", "wy", "wu", "wr", "K", "mem", "xi", "diag", "theta", "P"):
                 a, b = getattr(sf, name), getattr(sr, name)
                 a, b = (a[0], b[0]) if name in ("theta", "P") else (a, b)
@@ -132,3 +132,24 @@ def test_restored_state_continues_exactly():
     first = [ctrl.step(state, float(y)) for y in ys[1100:1300]]
     again = [ctrl.step(saved, float(y)) for y in ys[1100:1300]]
     assert first == again
+
+
+@needs_kernel
+@pytest.mark.parametrize("n", [1, 2, 6, 26, 64])
+def test_kernel_eigenvalue_clipping_equals_numpy(n):
+    """The kernel's Householder + QL clipping of P gives rls.clip_eigenvalues (LAPACK) to rounding,
+    for spectra over 9 decades straddling both bounds, with repeated eigenvalues."""
+    from fmu_src.core.rls import clip_eigenvalues
+
+    rng = np.random.default_rng(n)
+    for trial in range(50):
+        w = np.exp(rng.uniform(-8.0, 13.0, n))
+        if trial % 3 == 0:
+            w[: n // 2] = w[0]
+        Q, _ = np.linalg.qr(rng.normal(size=(n, n)))
+        P = (Q * w) @ Q.T
+        expected = clip_eigenvalues(P, 0.01, 1e4)
+        got = P.copy()
+        assert lib.nfbc_clip_eigenvalues(got.ctypes.data, n, 0.01, 1e4) == 0
+        np.testing.assert_allclose(got, expected, rtol=0, atol=1e-13 * np.abs(expected).max())
+        np.testing.assert_array_equal(got, got.T)
