@@ -58,6 +58,7 @@ from __future__ import annotations
 
 import copy
 import ctypes
+import functools
 import io
 import math
 import pickle
@@ -241,6 +242,7 @@ class ProjectSlave(Fmi2Slave):
         start, stop, step = self.default_experiment_values
         self.default_experiment = DefaultExperiment(start_time=start, stop_time=stop, step_size=step)
         self._info: dict[str, _VarInfo] = {}
+        self._real_access: tuple[dict, dict] | None = None  # see _real_accessors
         self._initialized = False
         self._failure: str | None = None
         self._terminated = False  # after fmi2Terminate only get, state, reset and free are allowed
@@ -293,10 +295,10 @@ class ProjectSlave(Fmi2Slave):
         if unit is not None and unit not in UNITS and unit not in self.extra_units:
             raise ValueError(f"variable {name}: unit {unit!r} is not defined in fmi_support.UNITS")
         attr = attr or name
-        if getter is None:
-            getter = lambda: getattr(self, attr)  # noqa: E731
+        if getter is None:  # partials of the built-ins: no Python frame per call
+            getter = functools.partial(getattr, self, attr)
         if setter is None and causality in (Fmi2Causality.parameter, Fmi2Causality.input):
-            setter = lambda value: setattr(self, attr, value)  # noqa: E731
+            setter = functools.partial(setattr, self, attr)
         if setter is None:
             setter = self._read_only(name)
         var = cls(name, causality=causality, variability=variability, initial=initial,
@@ -309,6 +311,18 @@ class ProjectSlave(Fmi2Slave):
             initial_depends=(tuple(initial_depends) if initial_depends is not None else None),
         )
         return var
+
+    def register_variable(self, var, nested: bool = True):
+        super().register_variable(var, nested=nested)
+        self._real_access = None  # rebuilt by the next get_real / set_real
+
+    def _real_accessors(self) -> tuple[dict, dict]:
+        """``({vr: getter}, {vr: setter})`` of the Real variables, for the get/set fast path."""
+        reals = [(vr, var) for vr, var in self.vars.items() if isinstance(var, Real)]
+        access = ({vr: var.getter for vr, var in reals},
+                  {vr: var.setter for vr, var in reals if var.setter is not None})
+        self._real_access = access
+        return access
 
     def _read_only(self, name):
         def refuse(value):
@@ -425,7 +439,14 @@ class ProjectSlave(Fmi2Slave):
         self.time = float(start_time)
 
     def get_real(self, vrs):
-        return self._guard("fmi2GetReal", super().get_real, vrs)
+        # Fast path: one dict of the Real getters. On any failure (unknown or non-Real reference,
+        # a getter raising) the checked path runs the call again, which gives pythonfmu's result
+        # or error and reports it (getters have no side effects).
+        try:
+            getters = (self._real_access or self._real_accessors())[0]
+            return [float(getters[vr]()) for vr in vrs]
+        except Exception:
+            return self._guard("fmi2GetReal", super().get_real, vrs)
 
     def get_integer(self, vrs):
         return self._guard("fmi2GetInteger", super().get_integer, vrs)
@@ -437,7 +458,14 @@ class ProjectSlave(Fmi2Slave):
         return self._guard("fmi2GetString", super().get_string, vrs)
 
     def set_real(self, vrs, values):
-        return self._guard("fmi2SetReal", super().set_real, vrs, values)
+        # Fast path as in get_real. On a failure the checked path sets the same values again in
+        # the same order (setters only assign), so the outcome and the error are pythonfmu's.
+        try:
+            setters = (self._real_access or self._real_accessors())[1]
+            for vr, value in zip(vrs, values):
+                setters[vr](value)
+        except Exception:
+            return self._guard("fmi2SetReal", super().set_real, vrs, values)
 
     def set_integer(self, vrs, values):
         return self._guard("fmi2SetInteger", super().set_integer, vrs, values)
