@@ -132,3 +132,32 @@ def test_state_hooks_copy_arrays():
     slave.do_step(0.0, 1.0)
     slave._set_fmu_state(_Tiny._fmu_state_from_bytes(blob))
     np.testing.assert_array_equal(slave.x, [0.0, 0.0])
+
+
+def test_real_get_and_set_fast_path_keeps_pythonfmu_semantics():
+    from fmu_src.fmi_support import FmuError
+
+    slave = _Tiny(instance_name="t")
+    gain, x1, x2 = 0, 1, 2  # value references in registration order
+    assert slave.get_real([x2, gain, x1]) == [0.0, 2.0, 0.0]
+    slave.set_real([gain], [3.5])
+    assert slave.gain == 3.5 and slave.get_real([gain]) == [3.5]
+    # a variable registered after the first get/set is found (the lookup is rebuilt)
+    slave.extra = 7.0
+    slave.real("extra", causality=Fmi2Causality.parameter, description="late")
+    assert slave.get_real([3]) == [7.0]
+    slave.set_real([3], [8.0])
+    assert slave.extra == 8.0
+    slave.integer("count", causality=Fmi2Causality.parameter, description="an Integer")
+    slave.count = 1
+    # errors: the value reference or type named, logged, raised as FmuError (fmi2Fatal)
+    for call, match in [(lambda: slave.get_real([999]), "fmi2GetReal: unknown value reference 999"),
+                        (lambda: slave.get_real([4]), "is not of type Real"),
+                        (lambda: slave.set_real([x1], [1.0]), "x\\[1\\] cannot be set")]:
+        with pytest.raises(FmuError, match=match):
+            call()
+        assert slave.log_queue[-1].status == 3
+    # a failing reference in the middle: the values before it are set, as by pythonfmu
+    with pytest.raises(FmuError, match="unknown value reference 999"):
+        slave.set_real([gain, 999, 3], [1.25, 0.0, 9.0])
+    assert slave.gain == 1.25 and slave.extra == 8.0
