@@ -39,6 +39,8 @@ far stay in ``result.csv``, the FMU's logged message is reported and the status 
 from __future__ import annotations
 
 import atexit
+import itertools
+import operator
 import platform
 import shutil
 import sys
@@ -310,6 +312,143 @@ class FmuInstance:
     def do_step(self, t: float, h: float) -> None:
         self.call("fmi2DoStep", t, self.slave.doStep, t, h)
 
+    # -- prepared calls for the stepping loop ------------------------------------------------
+    def _c_functions(self) -> dict[str, Any] | None:
+        """The FMU's FMI functions as FMPy bound them (argument types set), or None.
+
+        None when FMPy logs the calls (``fmiCallLogger``) or keeps them elsewhere than in
+        ``_functions`` (another FMPy version): then the prepared calls use FMPy's wrappers.
+        """
+        if getattr(self.slave, "fmiCallLogger", None) is not None:
+            return None
+        functions = getattr(self.slave, "_functions", None)
+        return functions if isinstance(functions, dict) else None
+
+    def _failure(self, function: str, status: int | None, t: float | None,
+                 exc: BaseException | None = None) -> RunFailure:
+        """What :meth:`call` raises for a failed call (status > fmi2Warning, or an exception)."""
+        if status is not None:
+            self.failed = status
+            return RunFailure(self.name, function, status, t, self._call_message())
+        self.failed = _FMI2_ERROR
+        return RunFailure(self.name, function, None, t, self._call_message() or _one_line(exc))
+
+    def reader(self, batch: _Batch) -> Callable[[float | None], list[Any]]:
+        """``t -> self.get(batch, t)``, with the value-reference and value arrays made once.
+
+        Calls the FMU's C functions directly (FMPy's ``getReal`` builds both arrays and checks the
+        status in two Python frames per call); the values, their types and the failures
+        (:class:`RunFailure` with the FMU's message) are those of :meth:`get`.
+        """
+        from fmpy.fmi2 import fmi2Boolean, fmi2Integer, fmi2Real, fmi2ValueReference
+
+        functions = self._c_functions()
+        ctypes_of = {"Real": fmi2Real, "Integer": fmi2Integer, "Boolean": fmi2Boolean}
+        if functions is None or not batch.groups or any(k not in ctypes_of for k in batch.groups):
+            return lambda t: self.get(batch, t)
+        calls = []
+        for kind, (vrs, pos) in batch.groups.items():
+            name = f"fmi2Get{kind}"
+            n = len(vrs)
+            calls.append((name, functions[name], (fmi2ValueReference * n)(*vrs), n,
+                          (ctypes_of[kind] * n)(), pos))
+        component = self.slave.component
+
+        if len(calls) == 1:  # one type: the values come back in the batch's order
+            name, fn, vr, n, buf, _pos = calls[0]
+
+            def read(t):
+                self._current = []
+                try:
+                    status = fn(component, vr, n, buf)
+                except Exception as exc:
+                    raise self._failure(name, None, t, exc) from None
+                if status > 1:
+                    raise self._failure(name, status, t)
+                return buf[:]
+            return read
+
+        size = len(batch.refs)
+
+        def read_mixed(t):
+            out: list[Any] = [None] * size
+            for name, fn, vr, n, buf, pos in calls:
+                self._current = []
+                try:
+                    status = fn(component, vr, n, buf)
+                except Exception as exc:
+                    raise self._failure(name, None, t, exc) from None
+                if status > 1:
+                    raise self._failure(name, status, t)
+                for p, v in zip(pos, buf):
+                    out[p] = v
+            return out
+        return read_mixed
+
+    def writer(self, batch: _Batch) -> Callable[[list[Any], float | None], None]:
+        """``(values, t) -> self.set(batch, values, t)``, with its arrays made once (as
+        :meth:`reader`); values converted as by :meth:`set` (float, int, bool)."""
+        from fmpy.fmi2 import fmi2Boolean, fmi2Integer, fmi2Real, fmi2ValueReference
+
+        functions = self._c_functions()
+        types = {"Real": (fmi2Real, float), "Integer": (fmi2Integer, int),
+                 "Boolean": (fmi2Boolean, bool)}
+        if functions is None or not batch.groups or any(k not in types for k in batch.groups):
+            return lambda values, t: self.set(batch, values, t)
+        calls = []
+        for kind, (vrs, pos) in batch.groups.items():
+            name = f"fmi2Set{kind}"
+            n = len(vrs)
+            ctype, convert = types[kind]
+            calls.append((name, functions[name], (fmi2ValueReference * n)(*vrs), n,
+                          (ctype * n)(), pos, convert))
+        component = self.slave.component
+
+        if len(calls) == 1 and calls[0][3] == 1:  # one scalar (a connection): no loop
+            name, fn, vr, n, buf, (p,), convert = calls[0]
+
+            def write_one(values, t):
+                buf[0] = convert(values[p])
+                self._current = []
+                try:
+                    status = fn(component, vr, 1, buf)
+                except Exception as exc:
+                    raise self._failure(name, None, t, exc) from None
+                if status > 1:
+                    raise self._failure(name, status, t)
+            return write_one
+
+        def write(values, t):
+            for name, fn, vr, n, buf, pos, convert in calls:
+                buf[:] = [convert(values[p]) for p in pos]
+                self._current = []
+                try:
+                    status = fn(component, vr, n, buf)
+                except Exception as exc:
+                    raise self._failure(name, None, t, exc) from None
+                if status > 1:
+                    raise self._failure(name, status, t)
+        return write
+
+    def stepper(self, h: float) -> Callable[[float], None]:
+        """``t -> self.do_step(t, h)`` through the FMU's C function (as :meth:`reader`)."""
+        from fmpy.fmi2 import fmi2True
+
+        functions = self._c_functions()
+        if functions is None:
+            return lambda t: self.do_step(t, h)
+        fn, component, h = functions["fmi2DoStep"], self.slave.component, float(h)
+
+        def step(t):
+            self._current = []
+            try:
+                status = fn(component, t, h, fmi2True)
+            except Exception as exc:
+                raise self._failure("fmi2DoStep", None, t, exc) from None
+            if status > 1:
+                raise self._failure("fmi2DoStep", status, t)
+        return step
+
     def close(self) -> None:
         """End the instance as FMI 2.0 allows after its last status; never raises.
 
@@ -420,6 +559,65 @@ def _post_step_readers(plan: Plan) -> set[str]:
     return {a.instance for a, b in plan.connections if pos[b.instance] > pos[a.instance]}
 
 
+def _gauss_seidel_step(fmus: dict[str, FmuInstance], w: _Wiring, order: list[str],
+                       post: set[str], h: float, recorder: Any) -> Callable[[float], None]:
+    """One Gauss-Seidel step at ``t`` (after the events) as prepared calls, made once per run.
+
+    The calls and the row are those of the loop this replaces: for each FMU in ``order``, its
+    inputs from the current outputs of their sources (faulted where the scenario says so), its
+    recorded values before its doStep (or after it, for the instances in ``post``), its doStep;
+    the row is written as soon as its last value is read (first, with no recorded variables).
+    """
+    ops: list[Callable[[float], None]] = []
+    parts: list[Any] = [None] * len(w.rec)  # the recorded values of each instance, this step
+    slot = {name: i for i, name in enumerate(w.rec)}
+    offsets, at = {}, 0
+    for name, batch in w.rec.items():
+        offsets[name], at = at, at + len(batch.refs)
+    pick = [offsets[inst] + i for inst, i in w.rec_pos]  # column -> index in the parts joined
+    write_row = recorder.write_row
+
+    def transfer(src: str, sb: _Batch, dst: str, db: _Batch) -> Callable[[float], None]:
+        read, write = fmus[src].reader(sb), fmus[dst].writer(db)
+        if (src, dst) in w.faults:
+            deliver = w.deliver
+            return lambda t: write(deliver(src, dst, read(t), t), t)
+        return lambda t: write(read(t), t)
+
+    def record(name: str) -> Callable[[float], None]:
+        read, i = fmus[name].reader(w.rec[name]), slot[name]
+
+        def get(t):
+            parts[i] = read(t)
+        return get
+
+    gather = operator.itemgetter(*pick) if len(pick) > 1 else (lambda seq: (seq[pick[0]],))
+    chain = itertools.chain.from_iterable
+
+    def row(t):
+        write_row(t, gather(parts[0] if len(parts) == 1 else list(chain(parts))))
+
+    if not w.rec:
+        ops.append(lambda t: write_row(t, []))
+    read_so_far = 0
+    for name in order:
+        for src, sb, db in w.into.get(name, ()):
+            ops.append(transfer(src, sb, name, db))
+        for when in ("pre", "post"):
+            if when == "post":
+                ops.append(fmus[name].stepper(h))
+            if name in w.rec and (name in post) == (when == "post"):
+                ops.append(record(name))
+                read_so_far += 1
+                if read_so_far == len(w.rec):
+                    ops.append(row)
+
+    def step(t):
+        for op in ops:
+            op(t)
+    return step
+
+
 def run_fmpy(plan: Plan, recorder: Any, progress: Progress | None = None) -> RunOutcome:
     """Execute ``plan`` with the FMPy master, writing rows to ``recorder``."""
     sc = plan.scenario
@@ -464,32 +662,20 @@ def run_fmpy(plan: Plan, recorder: Any, progress: Progress | None = None) -> Run
                             fmus[name].slave.exitInitializationMode)
             fmus[name].initialized = True
 
-        post = _post_step_readers(plan)
-        for k in range(n):
-            t = t0 + k * h
-            for ev in events_at.get(k, ()):
-                fmus[ev.target.instance].set(_Batch([ev.target]), [ev.value], t)
-            if plan.algorithm == "jacobi":
+        if plan.algorithm == "jacobi":
+            def step(t):
                 _transfer_jacobi(fmus, w, t)
                 recorder.write_row(t, _read_row(fmus, w, t))
                 for name in order:
                     fmus[name].do_step(t, h)
-            else:
-                parts: dict[str, list[Any]] = {}
-                pending = True
-                if not w.rec:
-                    recorder.write_row(t, [])
-                    pending = False
-                for name in order:
-                    _transfer_into(fmus, w, name, t)
-                    for when in ("pre", "post"):
-                        if when == "post":
-                            fmus[name].do_step(t, h)
-                        if name in w.rec and (name in post) == (when == "post"):
-                            parts[name] = fmus[name].get(w.rec[name], t)
-                            if pending and len(parts) == len(w.rec):
-                                recorder.write_row(t, [parts[i][j] for i, j in w.rec_pos])
-                                pending = False
+        else:
+            step = _gauss_seidel_step(fmus, w, order, _post_step_readers(plan), h, recorder)
+        for k in range(n):
+            t = t0 + k * h
+            if k in events_at:
+                for ev in events_at[k]:
+                    fmus[ev.target.instance].set(_Batch([ev.target]), [ev.value], t)
+            step(t)
             outcome.steps_completed = k + 1
             if progress is not None:
                 progress(k + 1, n)
