@@ -2,9 +2,11 @@
 
 Prints, in one run on one machine, medians over repeated runs of:
 
-1. the controller core's step (y_k -> u_k) in us, with a per-part breakdown (filters and
-   identifier, observer, control law, identified system), with the compiled kernel and without;
-2. the controller FMU's step under FMPy (setReal y, doStep, getReal u) in us;
+1. the controller core's step (y_k -> u_k) in us, while tracking and while commissioning, with a
+   per-part breakdown (filters, regression, change test, RLS, observer, identified system, control
+   law), with the compiled kernel (timed inside it) and with the numpy path;
+2. the controller FMU's step under FMPy (setReal y, doStep, getReal u) in us, tracking (and
+   commissioning);
 3. the floor: the same round trip on a trivial pass-through pythonfmu FMU built here;
 4. the paper 100-s scenario co-simulated from the two FMUs, wall time including loading, through
    FMPy and through libcosim, as a real-time factor (simulated s per wall s);
@@ -46,27 +48,47 @@ def _median_us(fn, n: int, repeat: int) -> float:
 
 
 def core_step(repeat: int, use_kernel: bool) -> dict:
-    """Per-step cost on the recorded closed-loop measurements of scenario (b), in tracking."""
+    """Per-step cost on the recorded closed-loop measurements of scenario (b): in tracking (the
+    headline figure) and while commissioning (26 consequents adapting instead of 6)."""
     from fmu_src.core.configs import default_config
     from fmu_src.core.stack import Controller
 
     ys = np.load(ROOT / "tests/core/data/reference_trajectories.npz")["b_y"]
     ctrl = Controller(default_config(), use_kernel=use_kernel)
     state = ctrl.initial_state()
-    k0 = ctrl.n_comm + 200
-    for k in range(k0):
-        ctrl.step(state, ys[k])
-    snapshot = state.copy()
+    k_comm, k0 = 300, ctrl.n_comm + 200
     block = 200
+    snapshots = {}
+    for k in range(k0):
+        if k == k_comm:
+            snapshots["commissioning"] = state.copy()
+        ctrl.step(state, ys[k])
+    snapshots["tracking"] = state.copy()
+    starts = {"commissioning": k_comm, "tracking": k0}
 
-    def run_block():
-        s = snapshot.copy()
-        for k in range(k0, k0 + block):
+    def run_block(phase):
+        s = snapshots[phase].copy()
+        for k in range(starts[phase], starts[phase] + block):
             ctrl.step(s, ys[k])
-    step_us = _median_us(run_block, 1, repeat) / block
+    out = {"kernel": ctrl.fast is not None}
+    for phase in ("tracking", "commissioning"):
+        out[f"{phase}_step_us"] = _median_us(lambda: run_block(phase), 1, repeat) / block
+    out["step_us"] = out["tracking_step_us"]
+    if ctrl.fast is not None:
+        for phase in ("tracking", "commissioning"):
+            ctrl.fast.profile(True)
+            for _ in range(repeat):
+                run_block(phase)
+            parts = ctrl.fast.timings()
+            ctrl.fast.profile(False)
+            parts["Python side (checks, scalars in/out, call)"] = \
+                out[f"{phase}_step_us"] - sum(parts.values())
+            out[f"{phase}_parts_us"] = parts
+        out["parts_us"] = out["tracking_parts_us"]
+        return out
 
-    # parts, each on a copy of the same tracking state
-    s = snapshot.copy()
+    # numpy path: each part on a copy of the same tracking state
+    s = snapshots["tracking"].copy()
     y, u = float(ys[k0]), s.u
     T, cfg = ctrl.config.T, ctrl.config
     F, g1 = ctrl._model(s.theta)
@@ -77,25 +99,19 @@ def core_step(repeat: int, use_kernel: bool) -> dict:
         200, repeat)
     parts["identifier (regression + change test + RLS)"] = _median_us(
         lambda: ctrl._rls_filter(s.copy(), y), 200, repeat) - _median_us(lambda: s.copy(), 200, repeat)
-    if ctrl.kernel is not None:
-        xe = s.xe.copy()
-        parts["observer (12), 4 RK4 sub-steps"] = _median_us(
-            lambda: ctrl.kernel.observer_advance(s.theta[0], xe.copy(), s.y_prev, y, u, T,
-                                                 cfg.observer_substeps), 200, repeat)
-    else:
-        parts["observer (12), 4 RK4 sub-steps"] = _median_us(
-            lambda: ctrl.observer.advance(s.xe.copy(), s.y_prev, y, u, T, F, g1), 50, repeat)
+    parts["observer (12), 4 RK4 sub-steps"] = _median_us(
+        lambda: ctrl.observer.advance(s.xe.copy(), s.y_prev, y, u, T, F, g1), 50, repeat)
     parts["identified system (4)"] = _median_us(
         lambda: ctrl._advance_identified_system(s.copy(), u, F), 100, repeat) \
         - _median_us(lambda: s.copy(), 200, repeat)
     yd = ctrl.reference.derivatives(s.wr, 10.0)
     th = {mdl.i: t for mdl, t in zip(ctrl.models, s.theta)}
-    fg = ctrl.kernel.last(s.theta[0], s.xe[:4]) if ctrl.kernel is not None else None
     parts["control law (13)-(15)"] = _median_us(
         lambda: ctrl.backstepping.control(s.xe[:4], 0.0, yd, th, s.K.copy(), s.mem.copy(),
-                                          s.cf.copy(), fg_last=fg), 200, repeat)
+                                          s.cf.copy()), 200, repeat)
     parts["state copy (failed steps leave the state untouched)"] = _median_us(lambda: s.copy(), 200, repeat)
-    return {"step_us": step_us, "parts_us": parts, "kernel": ctrl.kernel is not None}
+    out["parts_us"] = parts
+    return out
 
 
 def _build_passthrough(out: Path) -> dict[str, Path]:
@@ -105,8 +121,10 @@ def _build_passthrough(out: Path) -> dict[str, Path]:
             for name in ("ctrl", "plant")}
 
 
-def fmu_round_trip(fmu: Path, repeat: int, n: int = 2000, start: float = -10.0) -> float:
-    """setReal(y), doStep, getReal(u) on one instance under FMPy [us]."""
+def fmu_round_trip(fmu: Path, repeat: int, n: int = 2000, start: float = -10.0,
+                   warm: int = 1200) -> float:
+    """setReal(y), doStep, getReal(u) on one instance under FMPy [us], after ``warm`` steps (by
+    default past the controller's commissioning: the figure is for tracking)."""
     from fmpy import extract, read_model_description
     from fmpy.fmi2 import FMU2Slave
 
@@ -133,7 +151,7 @@ def fmu_round_trip(fmu: Path, repeat: int, n: int = 2000, start: float = -10.0) 
         slave.doStep(t[0], h)
         slave.getReal(uv)
         t[0] += h
-    for _ in range(200):
+    for _ in range(warm):
         one()
     result = _median_us(lambda: [one() for _ in range(n // 10)], 1, repeat) / (n // 10)
     slave.terminate()
@@ -172,9 +190,20 @@ def main(argv=None) -> int:
         r = core_step(args.repeat, use_kernel)
         key = "core_kernel" if use_kernel else "core_numpy"
         res[key] = r
-        print(f"   {'compiled kernel' if r['kernel'] else 'numpy path     '}: {r['step_us']:8.1f} us/step")
-        for part, us in r["parts_us"].items():
-            print(f"      {part:55s} {us:8.1f} us")
+        print(f"   {'compiled kernel' if r['kernel'] else 'numpy path     '}: "
+              f"{r['tracking_step_us']:8.1f} us/step tracking, "
+              f"{r['commissioning_step_us']:8.1f} us/step commissioning")
+        for phase in ("tracking", "commissioning"):
+            parts = r.get(f"{phase}_parts_us")
+            if parts is None and phase == "tracking":
+                parts = r["parts_us"]
+            if parts is None:
+                continue
+            print(f"      {phase}:")
+            for part, us in parts.items():
+                print(f"        {part:53s} {us:8.1f} us")
+    res["speedup_kernel_vs_numpy"] = res["core_numpy"]["step_us"] / res["core_kernel"]["step_us"]
+    print(f"   kernel / numpy path: {res['speedup_kernel_vs_numpy']:.1f}x faster")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         root = tmp / "project"
@@ -183,7 +212,10 @@ def main(argv=None) -> int:
         echo = _build_passthrough(tmp / "echo")
         print("2. controller FMU round trip under FMPy (setReal y, doStep, getReal u)")
         res["fmu_controller_us"] = fmu_round_trip(built["controller"], args.repeat)
-        print(f"   {res['fmu_controller_us']:8.1f} us")
+        res["fmu_controller_commissioning_us"] = fmu_round_trip(built["controller"], args.repeat,
+                                                                 n=1000, warm=200)
+        print(f"   {res['fmu_controller_us']:8.1f} us tracking, "
+              f"{res['fmu_controller_commissioning_us']:8.1f} us commissioning")
         print("3. floor: pass-through pythonfmu FMU, same round trip")
         res["fmu_passthrough_us"] = fmu_round_trip(echo["ctrl"], args.repeat)
         print(f"   {res['fmu_passthrough_us']:8.1f} us")

@@ -180,7 +180,7 @@ class NeuroFuzzyController(ProjectSlave):
     author = "nfbc project"
     version = "0.1.0"
     model_options = {"canHandleVariableCommunicationStepSize": False}
-    state_attributes = ("params", "host_set", "base", "y", "y_ref", "out")
+    state_attributes = ("params", "host_set", "base", "y", "y_ref")
 
     def __init__(self, **kwargs):
         builtin = builtin_config()
@@ -200,7 +200,8 @@ class NeuroFuzzyController(ProjectSlave):
         self._applied: dict | None = None
         self._configured_base: str | None = None
         self.state: ControllerState | None = None
-        self.out: dict[str, float] = {}
+        self._outputs: dict = {}          # name -> function of the state (the controller's)
+        self._params_changed = False      # set by a parameter's setter, cleared once applied
 
         self.real("y", causality=Fmi2Causality.input, unit="rad",
                   description="measurement y = x1, sampled at the start of each step")
@@ -241,7 +242,7 @@ class NeuroFuzzyController(ProjectSlave):
         if base == "phase":
             self.integer(name, causality=OUT, variability=Fmi2Variability.discrete,
                          description="phase: 0 commissioning, 1 tracking",
-                         getter=lambda: int(self.out.get("phase", 0)), initial_depends=[])
+                         getter=self._phase, initial_depends=[])
             return
         self.real(name, causality=OUT, variability=Fmi2Variability.discrete, unit=unit,
                   description=text, getter=lambda: self._output(name), initial_depends=[])
@@ -269,15 +270,22 @@ class NeuroFuzzyController(ProjectSlave):
         if base == "phase":
             self.integer(name, causality=OUT, variability=Fmi2Variability.discrete,
                          description="phase: 0 commissioning, 1 tracking",
-                         getter=lambda: int(self.out.get("phase", 0)), initial_depends=[])
+                         getter=self._phase, initial_depends=[])
             return
         self.real(name, causality=OUT, variability=Fmi2Variability.discrete, unit=unit,
                   description=text, getter=lambda: self._output(name), initial_depends=[])
 
     def _output(self, name: str) -> float:
-        """An output's value; before the first sample u is the initial state's 0 (so that a host
-        reading it in initialization mode gets a usable torque), the others NaN."""
-        return float(self.out.get(name, 0.0 if name == "u" else math.nan))
+        """An output's value, read from the controller state; before initialization u is 0 (so
+        that a host reading it early gets a usable torque), the others NaN, as are outputs the
+        configuration does not have."""
+        fn = self._outputs.get(name)
+        if fn is None or self.state is None:
+            return 0.0 if name == "u" else math.nan
+        return fn(self.state)
+
+    def _phase(self) -> int:
+        return 0 if self.state is None else int(self.state.phase)
 
     def _register_parameter(self, name: str, value):
         unit, text = _describe(name)
@@ -288,6 +296,7 @@ class NeuroFuzzyController(ProjectSlave):
 
         def setter(v):
             self.params[name] = v
+            self._params_changed = True
             if name not in self.host_set:
                 self.host_set.append(name)
 
@@ -313,7 +322,8 @@ class NeuroFuzzyController(ProjectSlave):
     def initialize(self):
         self._cfg, self._ctrl, self._applied = self._configure()
         self.state = self._ctrl.initial_state()
-        self.out = self._ctrl.outputs(self.state)
+        self._outputs = self._ctrl.output_functions()
+        self._params_changed = False
 
     def advance(self, t, h):
         ctrl, cfg = self._ctrl, self._cfg
@@ -322,7 +332,9 @@ class NeuroFuzzyController(ProjectSlave):
         if self.base != self._configured_base:
             raise ValueError(f"controller parameter config={self.base!r}: is fixed, it cannot "
                              "change after initialization")
-        chosen = {name: self.params[name] for name in self.host_set}
+        chosen = self._applied
+        if self._params_changed:
+            chosen = {name: self.params[name] for name in self.host_set}
         if chosen != self._applied:
             current = cfg.parameters()
             changed = [n for n in chosen if current.get(n) != chosen[n]]
@@ -334,8 +346,10 @@ class NeuroFuzzyController(ProjectSlave):
         y = float(self.y)
         y_ref = float(self.y_ref) if cfg.ref_source == "external" else None
         ctrl.step(self.state, y, y_ref)   # leaves the state unchanged when it raises
+        if ctrl is not self._ctrl:
+            self._outputs = ctrl.output_functions()
         self._cfg, self._ctrl, self._applied = cfg, ctrl, chosen
-        self.out = ctrl.outputs(self.state)
+        self._params_changed = False
 
     def capture_state(self):
         state = super().capture_state()
@@ -350,10 +364,13 @@ class NeuroFuzzyController(ProjectSlave):
     def after_restore(self):
         if not self._initialized:
             self._ctrl = None
+            self._outputs = {}
             return
         chosen = {name: self.params[name] for name in self.host_set}
         if self._ctrl is None or chosen != self._applied or self._configured_base != self.base:
             self._cfg, self._ctrl, self._applied = self._configure()
+        self._outputs = self._ctrl.output_functions()
+        self._params_changed = False
 
     @classmethod
     def state_to_plain(cls, state):

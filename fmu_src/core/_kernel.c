@@ -10,6 +10,7 @@
  */
 #include <math.h>
 #include <string.h>
+#include <time.h>
 
 #define MAXN 16
 #define MAXR 256
@@ -578,8 +579,23 @@ static void matvec(const double *A, const double *x, int rows, int cols, double 
     for (int i = 0; i < rows; ++i) out[i] = dot(A + i * cols, x, cols);
 }
 
+/* Optional per-part timing (kc[7] non-NULL: PROF_COUNT accumulators in us, and the number of
+ * completed steps last); added only when a step completes. */
+enum { PR_FILTERS, PR_REGRESSION, PR_CHANGE, PR_RLS, PR_OBSERVER, PR_IDSYS, PR_CONTROL, PR_COPIES,
+       PROF_COUNT };
+
+static double now_us(void)
+{
+    struct timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return (double)ts.tv_sec * 1e6 + (double)ts.tv_nsec * 1e-3;
+}
+
+#define MARK(part) do { if (prof) { double t_ = now_us(); pr[part] += t_ - t_mark; t_mark = t_; } } while (0)
+
 int nfbc_step(const void *const *kc, double *const *S, double *sc, double y, double r)
 {
+    double *prof = (double *)kc[7], pr[PROF_COUNT] = {0}, t_mark = prof ? now_us() : 0.0;
     const double *dv = kc[0];
     const int *fi = kc[1], *gi = kc[3];
     const double *fd = kc[2], *gd = kc[4];
@@ -616,6 +632,7 @@ int nfbc_step(const void *const *kc, double *const *S, double *sc, double y, dou
     memcpy(xi, S[S_XI], sizeof(double) * m);
     double y_prev = sc[C_YPREV], u_prev = sc[C_U], id_level = sc[C_IDLEVEL];
     int id_quiet = (int)sc[C_IDQUIET];
+    MARK(PR_COPIES);
 
     /* 2-3. filters and identification */
     if (si[I_FILTER]) {
@@ -626,6 +643,7 @@ int nfbc_step(const void *const *kc, double *const *S, double *sc, double y, dou
         Phi = sd + ao[A_PHIU]; G0 = sd + ao[A_G0U];
         matvec(Phi, wu, N, N, tmp);
         for (int i = 0; i < N; ++i) wu[i] = tmp[i] + G0[i] * u_prev;
+        MARK(PR_FILTERS);
         int identifying = si[I_IDENTIFY] && (tracking ? si[I_ADAPT_TRACK] : k <= si[I_NEXCITE]);
         if (identifying && id_quiet == 0) {
             double v[MAXN + 2], xs[MAXN + 1], phi[MAXP];
@@ -645,6 +663,7 @@ int nfbc_step(const void *const *kc, double *const *S, double *sc, double y, dou
             } else {
                 target -= sd[D_GKNOWN] * uf;
             }
+            MARK(PR_REGRESSION);
             if (tracking && si[I_DETECT]) {
                 double ms = sqrt(1.0 + dot(phi, phi, np_));
                 double e = (target - dot(phi, theta, np_)) / ms;
@@ -656,6 +675,7 @@ int nfbc_step(const void *const *kc, double *const *S, double *sc, double y, dou
                 if (fabs(e) > bound && (k_change < 0 || k - k_change > si[I_NHOLDOFF]))
                     return STEP_BAIL;          /* a change: the restart is the Python path's */
             }
+            MARK(PR_CHANGE);
             const int *act = (tracking && si[I_ACTIVE]) ? ao + A_COUNT : NULL;
             int rc = rls_update(theta, P, phi, target, np_, act, pdim,
                                 tracking ? sd[D_TLAM] : sd[D_LAM],
@@ -665,6 +685,7 @@ int nfbc_step(const void *const *kc, double *const *S, double *sc, double y, dou
                                 si[I_HAS_BOUNDS] ? sd + ao[A_UPPER] : NULL,
                                 si[I_NORMALIZE], tracking ? si[I_DIRECTIONAL] : 0);
             if (rc) return STEP_BAIL;
+            MARK(PR_RLS);
         }
     }
     /* 4. observer */
@@ -673,6 +694,7 @@ int nfbc_step(const void *const *kc, double *const *S, double *sc, double y, dou
                               si[I_NSUB], 0))
         return STEP_BAIL;
     if (id_quiet > 0) id_quiet -= 1;
+    MARK(PR_OBSERVER);
     if (tracking) {
         int finite = 1;
         for (int i = 0; i < m; ++i) finite &= isfinite(xi[i]);
@@ -685,6 +707,7 @@ int nfbc_step(const void *const *kc, double *const *S, double *sc, double y, dou
             for (int i = 0; i < m; ++i) xi[i] = ok ? xn[i] : NAN;
         }
     }
+    MARK(PR_IDSYS);
     /* 5-6. reference and control */
     double fg[2];
     int undefined = nfbc_model_last(dv, fi, fd, gi, gd, theta, xe, fg);
@@ -753,6 +776,7 @@ int nfbc_step(const void *const *kc, double *const *S, double *sc, double y, dou
     diag[1 + 2 * m + m - 1] = fg[0];
     diag[1 + 3 * m + m - 1] = fg[1];
 
+    MARK(PR_CONTROL);
     /* commit */
     memcpy(S[S_XE], xe, sizeof(double) * n);
     memcpy(S[S_THETA], theta, sizeof(double) * np_);
@@ -767,5 +791,10 @@ int nfbc_step(const void *const *kc, double *const *S, double *sc, double y, dou
     sc[C_U] = u;
     sc[C_IDLEVEL] = id_level;
     sc[C_IDQUIET] = id_quiet;
+    MARK(PR_COPIES);
+    if (prof) {
+        for (int i = 0; i < PROF_COUNT; ++i) prof[i] += pr[i];
+        prof[PROF_COUNT] += 1.0;
+    }
     return STEP_OK;
 }

@@ -179,6 +179,10 @@ _DOUBLES = ("T", "lam", "p_min", "p_max", "track_lam", "track_p_min", "track_p_m
 _ARRAYS = ("Phi_y", "G0_y", "G1_y", "Phi_u", "G0_u", "C", "lower", "upper", "ref_a", "ref_Phi",
            "ref_Gam", "form_z", "form_xd", "form_num", "w_const", "theta_prior", "excitation")
 _SCALARS = ("k", "y_prev", "u", "id_level", "id_quiet", "k_change", "phase", "p_dim")
+PROFILE_PARTS = ("filters (2 SVF)", "regression (chain map, ANFIS regressor)", "change test",
+                 "RLS (update, eigenvalue bounds)", "observer (12), RK4 sub-steps",
+                 "identified system (4)", "reference and control law (13)-(15)",
+                 "state in/out (commit on success)")
 
 
 class FastStep:
@@ -254,7 +258,8 @@ class FastStep:
         self.km = km
         self.consts = np.array([km.dv.ctypes.data, km.fi.ctypes.data, km.fd.ctypes.data,
                                 km.gi.ctypes.data, km.gd.ctypes.data, self.si.ctypes.data,
-                                self.sd.ctypes.data], dtype=np.uintp)
+                                self.sd.ctypes.data, 0], dtype=np.uintp)
+        self._profile = None
         self.sc = np.zeros(len(_SCALARS))
         self._fn = km.lib.nfbc_step
         self._c, self._sc = self.consts.ctypes.data, self.sc.ctypes.data
@@ -262,6 +267,18 @@ class FastStep:
         self._cached = None
         self._table = None
         self._t_addr = 0
+
+    def profile(self, on: bool = True) -> None:
+        """Start (reset) or stop timing the parts of every completed step (:meth:`timings`)."""
+        self._profile = np.zeros(len(PROFILE_PARTS) + 1) if on else None
+        self.consts[7] = 0 if self._profile is None else self._profile.ctypes.data
+
+    def timings(self) -> dict[str, float]:
+        """Mean time per completed step of each part since :meth:`profile` [us]."""
+        if self._profile is None or self._profile[-1] == 0:
+            return {}
+        n = self._profile[-1]
+        return {part: float(t / n) for part, t in zip(PROFILE_PARTS, self._profile[:-1])}
 
     @staticmethod
     def applies(ctrl) -> bool:

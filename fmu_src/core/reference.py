@@ -65,6 +65,9 @@ class Reference:
         M[:order, order] = B
         E = expm(M * T)
         self.Phi, self.Gam = E[:order, :order].copy(), E[:order, order].copy()
+        self._a = [float(v) for v in self.a]
+        self._Phi = [[float(v) for v in row] for row in self.Phi]
+        self._Gam = [float(v) for v in self.Gam]
         self.A = A
         half = period / 2.0 / T
         self.half_period_steps = int(round(half)) if abs(half - round(half)) < 1e-9 else None
@@ -77,19 +80,28 @@ class Reference:
             phase = int(math.floor(k * self.T / (self.period / 2.0) + 1e-9)) % 2
         return self.amplitude if phase == 0 else -self.amplitude
 
+    # The sums below run left to right on floats, as in the compiled kernel (_kernel.c), so that
+    # every controller tracks bit for bit the same y_d (BLAS kernels may order or fuse them).
     def derivatives(self, w: np.ndarray, r: float) -> np.ndarray:
         """``[y_d, y_d', ..., y_d^(n_derivatives)]`` from the filter state ``w`` and input ``r``."""
-        n = self.order
-        out = np.zeros(self.n_derivatives + 1)
+        n, a = self.order, self._a
         # state derivatives of the companion form: w_j' = w_{j+1}, w_n' = gain r - a.w
-        jet = list(w) + [self.gain * r - float(self.a @ w)]
+        jet = [float(v) for v in w]
+        jet.append(self.gain * r - _dot(a, jet))
         # beyond the filter order: differentiate y_d^(n) = gain r - a . w with r' = 0
         while len(jet) < self.n_derivatives + 1:
-            nxt = -float(self.a @ np.array(jet[-n:]))
-            jet.append(nxt)
-        out[:] = jet[:self.n_derivatives + 1]
-        return out
+            jet.append(-_dot(a, jet[-n:]))
+        return np.array(jet[:self.n_derivatives + 1])
 
     def advance(self, w: np.ndarray, r: float) -> None:
         """Advance the filter state in place over one sample with ``r`` held."""
-        w[:] = self.Phi @ w + self.Gam * r
+        x = [float(v) for v in w]
+        w[:] = [_dot(row, x) + g * r for row, g in zip(self._Phi, self._Gam)]
+
+
+def _dot(a, b) -> float:
+    """``sum(a_i b_i)`` left to right from 0.0."""
+    s = 0.0
+    for x, y in zip(a, b):
+        s += x * y
+    return s

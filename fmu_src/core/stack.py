@@ -21,6 +21,7 @@ from __future__ import annotations
 import io
 import math
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 
@@ -646,25 +647,33 @@ class Controller:
                 s.diag[off_g + i - 1] = mdl.g_value(x, s.theta[j])
 
     # ---- outputs -------------------------------------------------------------------------------
-    def outputs(self, state: ControllerState) -> dict[str, float]:
-        """Named outputs after the last step (FMU output names)."""
-        m, d = self.m, state.diag
-        out = {"u": state.u, "y_d": float(d[0]), "phase": float(state.phase),
-               "t": (state.k - 1 - self.n_comm) * self.config.T}
+    def output_functions(self) -> dict[str, Callable[[ControllerState], float]]:
+        """``{FMU output name: function of the state}``, built once: an output costs its read only."""
+        fns = getattr(self, "_output_fns", None)
+        if fns is not None:
+            return fns
+        m, n_comm, T = self.m, self.n_comm, self.config.T
+        fns = {"u": lambda s: s.u, "y_d": lambda s: float(s.diag[0]),
+               "phase": lambda s: float(s.phase), "t": lambda s: (s.k - 1 - n_comm) * T}
         for i in range(1, m + 1):
-            out[f"x_hat[{i}]"] = float(state.xe[i - 1])
-            out[f"z[{i}]"] = float(d[i])
+            fns[f"x_hat[{i}]"] = lambda s, j=i - 1: float(s.xe[j])
+            fns[f"z[{i}]"] = lambda s, j=i: float(s.diag[j])
             if i >= 2:
-                out[f"x_d[{i}]"] = float(d[m + i])
+                fns[f"x_d[{i}]"] = lambda s, j=m + i: float(s.diag[j])
         for kind, i in self.config.structure.identified():
             off = 1 + 2 * m if kind == "f" else 1 + 3 * m
-            out[f"{kind}_hat[{i}]"] = float(d[off + i - 1])
-        out["y_i"] = float(state.xi[0])
-        out["sensor_ok"] = float(state.sensor_ok)
+            fns[f"{kind}_hat[{i}]"] = lambda s, j=off + i - 1: float(s.diag[j])
+        fns["y_i"] = lambda s: float(s.xi[0])
+        fns["sensor_ok"] = lambda s: float(s.sensor_ok)
         if self.config.extended:
-            out["sigma_hat"] = float(state.xe[m])
-        out["K_hat"] = float(np.abs(state.K).sum())
-        return out
+            fns["sigma_hat"] = lambda s: float(s.xe[m])
+        fns["K_hat"] = lambda s: float(np.abs(s.K).sum())
+        self._output_fns = fns
+        return fns
+
+    def outputs(self, state: ControllerState) -> dict[str, float]:
+        """Named outputs after the last step (FMU output names)."""
+        return {name: fn(state) for name, fn in self.output_functions().items()}
 
 
 def _assign(dst: ControllerState, src: ControllerState) -> None:
