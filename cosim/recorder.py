@@ -2,8 +2,9 @@
 
 ``result.csv`` follows FMPy's CSV layout: a header of quoted names, ``"time"`` first, then one
 row per communication point, values written with ``repr`` (shortest string that reads back to
-the same double). Rows are flushed every ``flush_every`` rows, so a run that fails or is killed
-keeps what it computed. Booleans are written as 0/1.
+the same double). Rows are written and flushed in blocks of ``flush_every`` rows (and on
+:meth:`CsvRecorder.flush` and :meth:`CsvRecorder.close`), so a run that fails or is interrupted keeps
+what it computed, and the file holds whole rows only. Booleans are written as 0/1.
 
 Memory: the recorder holds in memory only the columns named in ``keep`` (8 bytes per value); any
 other column asked for with :meth:`CsvRecorder.column` is read back from the file (0.6 s per
@@ -56,9 +57,11 @@ class CsvRecorder:
         for j, name in enumerate(names):
             if name in wanted and name not in self._kept:
                 self._kept[name] = (j, array("d"))
+        self._kept_items = tuple(self._kept.values())
+        self._n_values = len(self.columns)
         self._n_rows = 0
         self._last_time: float | None = None
-        self._pending = 0
+        self._lines: list[str] = []  # formatted rows not yet written (at most flush_every)
         self._file = open(self.path, "w", encoding="utf-8", newline="\n")
         self._file.write(",".join(f'"{c}"' for c in names) + "\n")
         self._file.flush()
@@ -78,29 +81,39 @@ class CsvRecorder:
         return self._last_time
 
     def write_row(self, t: float, values: Sequence[float]) -> None:
-        """Append the sample at time ``t``; ``values`` in column order."""
-        if len(values) != len(self.columns):
+        """Append the sample at time ``t``; ``values`` in column order.
+
+        The row is formatted now and written with the next :meth:`flush` (every ``flush_every``
+        rows). Raises ValueError, writing nothing, when the number of values is not the number of
+        columns or a value is not a number.
+        """
+        if len(values) != self._n_values:
             raise ValueError(f"row at t = {t} has {len(values)} values for "
                              f"{len(self.columns)} columns")
-        row = [float(t), *(float(v) for v in values)]
-        line = ",".join(map(repr, row)) + "\n"
-        for j, kept in self._kept.values():
+        row = [float(t), *map(float, values)]
+        lines = self._lines
+        lines.append(",".join(map(repr, row)))
+        for j, kept in self._kept_items:
             kept.append(row[j])
         self._n_rows += 1
         self._last_time = row[0]
-        self._file.write(line)
-        self._pending += 1
-        if self._pending >= self.flush_every:
+        if len(lines) >= self.flush_every:
             self.flush()
 
     def flush(self) -> None:
-        if not self._file.closed:
-            self._file.flush()
-        self._pending = 0
+        """Write the rows formatted so far and flush the file."""
+        if self._file.closed:
+            self._lines.clear()
+            return
+        if self._lines:
+            self._lines.append("")  # the newline after the last row
+            self._file.write("\n".join(self._lines))
+            self._lines.clear()
+        self._file.flush()
 
     def close(self) -> None:
         if not self._file.closed:
-            self._file.flush()
+            self.flush()
             self._file.close()
 
     def column(self, name: str) -> np.ndarray | None:

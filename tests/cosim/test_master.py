@@ -5,6 +5,7 @@ Gauss-Seidel (zero delay):  x_k = r + (x0 - r) (1 - K h b)^k,  u_k = -K (x_k - r
 Jacobi (one-step delay):    x_(k+1) = x_k + h b u_k,  u_k = -K (x_(k-1) - r),  u_0 = 0.
 """
 import json
+import math
 
 import numpy as np
 import pytest
@@ -217,6 +218,36 @@ def test_summary_contents(standins, write_scenario, tmp_path):
     assert m["rms_e"] == 0.0 and m["max_abs_u"] == pytest.approx(2.4)
     assert summary["wall_time_s"] > 0 and summary["real_time_factor"] > 0
     assert summary["start_values"]["controller.K"] == 3.0
+
+
+def test_recorder_writes_whole_rows_in_blocks_as_repr(tmp_path):
+    # long rows (30 columns of 17-digit values) do not reach the file between two flushes, so a
+    # killed run never leaves a torn row; flush() and close() write what is pending
+    rng = np.random.default_rng(3)
+    cols = [f"c{j}" for j in range(30)]
+    data = rng.standard_normal((25, 30)) * 10.0 ** rng.integers(-9, 9, (25, 30))
+    data[3, 4], data[4, 5], data[6, 7] = math.nan, -0.0, math.inf
+    rec = CsvRecorder(tmp_path, cols, flush_every=10)
+    path = tmp_path / "result.csv"
+    for k, row in enumerate(data[:15]):
+        rec.write_row(0.01 * k, [*row[:-1], True] if k == 2 else row)
+        assert path.read_text().count("\n") - 1 == 10 * ((k + 1) // 10)
+    with pytest.raises(ValueError, match="29 values for 30 columns"):
+        rec.write_row(1.0, data[0, :29])
+    with pytest.raises(ValueError):
+        rec.write_row(1.0, [*data[0, :29], "not a number"])
+    rec.flush()
+    assert path.read_text().count("\n") - 1 == 15 and rec.n_rows == 15
+    for k, row in enumerate(data[15:], start=15):
+        rec.write_row(0.01 * k, row)
+    rec.close()
+    lines = path.read_text().split("\n")
+    assert lines[-1] == "" and len(lines) == 1 + 25 + 1
+    expected = [",".join(map(repr, [0.01 * k, *map(float, ([*row[:-1], True] if k == 2 else row))]))
+                for k, row in enumerate(data)]
+    assert lines[1:-1] == expected
+    assert rec.last_time == 0.01 * 24
+    rec.flush()  # after close: nothing to do, no error
 
 
 def test_recorder_flushes_every_n_rows(tmp_path):

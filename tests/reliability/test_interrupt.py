@@ -22,8 +22,12 @@ PAPER_100S = ROOT / "cosim" / "scenarios" / "paper-100s.toml"
 
 @pytest.fixture(scope="module")
 def paper_100s(project_fmus, tmp_path_factory) -> Path:
-    """cosim/scenarios/paper-100s.toml with the FMU paths pointing at the session's fresh builds."""
+    """cosim/scenarios/paper-100s.toml with the FMU paths pointing at the session's fresh builds,
+    run for 1000 s instead of 100 s: the whole 100 s now takes about a second, so the signal must
+    not arrive after the end of the run."""
     text = PAPER_100S.read_text(encoding="utf-8")
+    assert "\nstop_time = 100.0" in text
+    text = text.replace("\nstop_time = 100.0", "\nstop_time = 1000.0", 1)
     for rel, which in (("dist/NeuroFuzzyController.fmu", "controller"),
                        ("dist/FlexibleJointPlant.fmu", "plant")):
         assert f'"{rel}"' in text
