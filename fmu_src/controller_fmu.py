@@ -200,7 +200,9 @@ class NeuroFuzzyController(ProjectSlave):
         self._applied: dict | None = None
         self._configured_base: str | None = None
         self.state: ControllerState | None = None
-        self._outputs: dict = {}          # name -> function of the state (the controller's)
+        self._read = None                 # the controller's output reader (of _out_names)
+        self._flat_of, self._flat_k, self._flat = None, -1, []   # outputs of one state, cached
+        self._out_names: list[str] = []   # Real outputs in registration order
         self._params_changed = False      # set by a parameter's setter, cleared once applied
 
         self.real("y", causality=Fmi2Causality.input, unit="rad",
@@ -217,6 +219,9 @@ class NeuroFuzzyController(ProjectSlave):
                                    f"('{cfg.name}', m = {cfg.structure.m})"))
         for name, value in self.params.items():
             self._register_parameter(name, value)
+        by_name = {v.name: vr for vr, v in self.vars.items()}
+        self._out_slot = {by_name[name]: i for i, name in enumerate(self._out_names)}
+        self._out_index = {name: i for i, name in enumerate(self._out_names)}
 
     # -- registration ------------------------------------------------------------------------
     def _register_output(self, name: str):
@@ -244,6 +249,7 @@ class NeuroFuzzyController(ProjectSlave):
                          description="phase: 0 commissioning, 1 tracking",
                          getter=self._phase, initial_depends=[])
             return
+        self._out_names.append(name)
         self.real(name, causality=OUT, variability=Fmi2Variability.discrete, unit=unit,
                   description=text, getter=lambda: self._output(name), initial_depends=[])
 
@@ -272,6 +278,7 @@ class NeuroFuzzyController(ProjectSlave):
                          description="phase: 0 commissioning, 1 tracking",
                          getter=self._phase, initial_depends=[])
             return
+        self._out_names.append(name)
         self.real(name, causality=OUT, variability=Fmi2Variability.discrete, unit=unit,
                   description=text, getter=lambda: self._output(name), initial_depends=[])
 
@@ -279,10 +286,33 @@ class NeuroFuzzyController(ProjectSlave):
         """An output's value, read from the controller state; before initialization u is 0 (so
         that a host reading it early gets a usable torque), the others NaN, as are outputs the
         configuration does not have."""
-        fn = self._outputs.get(name)
-        if fn is None or self.state is None:
+        values = self._outputs_now()
+        if values is None:
             return 0.0 if name == "u" else math.nan
-        return fn(self.state)
+        return values[self._out_index[name]]
+
+    def _outputs_now(self) -> list | None:
+        """Every Real output of the current state (computed once per state and sample)."""
+        st = self.state
+        if st is None or self._read is None:
+            return None
+        if st is not self._flat_of or st.k != self._flat_k:
+            self._flat, self._flat_of, self._flat_k = self._read(st), st, st.k
+        return self._flat
+
+    def _use(self, ctrl) -> None:
+        self._read = ctrl.output_reader(self._out_names)
+        self._flat_of = None
+
+    def get_real(self, vrs):
+        values = self._outputs_now()
+        if values is not None:
+            slot = self._out_slot
+            try:
+                return [values[slot[vr]] for vr in vrs]
+            except (KeyError, TypeError):     # not only outputs: the general path
+                pass
+        return super().get_real(vrs)
 
     def _phase(self) -> int:
         return 0 if self.state is None else int(self.state.phase)
@@ -322,7 +352,7 @@ class NeuroFuzzyController(ProjectSlave):
     def initialize(self):
         self._cfg, self._ctrl, self._applied = self._configure()
         self.state = self._ctrl.initial_state()
-        self._outputs = self._ctrl.output_functions()
+        self._use(self._ctrl)
         self._params_changed = False
 
     def advance(self, t, h):
@@ -347,7 +377,7 @@ class NeuroFuzzyController(ProjectSlave):
         y_ref = float(self.y_ref) if cfg.ref_source == "external" else None
         ctrl.step(self.state, y, y_ref)   # leaves the state unchanged when it raises
         if ctrl is not self._ctrl:
-            self._outputs = ctrl.output_functions()
+            self._use(ctrl)
         self._cfg, self._ctrl, self._applied = cfg, ctrl, chosen
         self._params_changed = False
 
@@ -364,12 +394,12 @@ class NeuroFuzzyController(ProjectSlave):
     def after_restore(self):
         if not self._initialized:
             self._ctrl = None
-            self._outputs = {}
+            self._read = None
             return
         chosen = {name: self.params[name] for name in self.host_set}
         if self._ctrl is None or chosen != self._applied or self._configured_base != self.base:
             self._cfg, self._ctrl, self._applied = self._configure()
-        self._outputs = self._ctrl.output_functions()
+        self._use(self._ctrl)
         self._params_changed = False
 
     @classmethod

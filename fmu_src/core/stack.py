@@ -647,33 +647,47 @@ class Controller:
                 s.diag[off_g + i - 1] = mdl.g_value(x, s.theta[j])
 
     # ---- outputs -------------------------------------------------------------------------------
-    def output_functions(self) -> dict[str, Callable[[ControllerState], float]]:
-        """``{FMU output name: function of the state}``, built once: an output costs its read only."""
-        fns = getattr(self, "_output_fns", None)
-        if fns is not None:
-            return fns
-        m, n_comm, T = self.m, self.n_comm, self.config.T
-        fns = {"u": lambda s: s.u, "y_d": lambda s: float(s.diag[0]),
-               "phase": lambda s: float(s.phase), "t": lambda s: (s.k - 1 - n_comm) * T}
+    def output_names(self) -> list[str]:
+        """The controller's outputs (FMU output names), in a fixed order."""
+        m = self.m
+        names = ["u", "y_d", "phase", "t"]
         for i in range(1, m + 1):
-            fns[f"x_hat[{i}]"] = lambda s, j=i - 1: float(s.xe[j])
-            fns[f"z[{i}]"] = lambda s, j=i: float(s.diag[j])
+            names += [f"x_hat[{i}]", f"z[{i}]"] + ([f"x_d[{i}]"] if i >= 2 else [])
+        names += [f"{kind}_hat[{i}]" for kind, i in self.config.structure.identified()]
+        names += ["y_i", "sensor_ok"] + (["sigma_hat"] if self.config.extended else []) + ["K_hat"]
+        return names
+
+    def output_reader(self, names) -> Callable[[ControllerState], list]:
+        """A function of the state giving the outputs ``names`` as a list of floats (NaN for a name
+        this configuration does not have): one gather per read, no per-name Python call."""
+        m, n_comm, T = self.m, self.n_comm, self.config.T
+        # base row: u, phase, t, y_i, sensor_ok, K_hat, NaN, then x_hat (all n), then diag
+        XE, NAN = 7, 6
+        DG = XE + self.observer.n
+        pos = {"u": 0, "phase": 1, "t": 2, "y_i": 3, "sensor_ok": 4, "K_hat": 5, "y_d": DG}
+        for i in range(1, m + 1):
+            pos[f"x_hat[{i}]"] = XE + i - 1
+            pos[f"z[{i}]"] = DG + i
             if i >= 2:
-                fns[f"x_d[{i}]"] = lambda s, j=m + i: float(s.diag[j])
+                pos[f"x_d[{i}]"] = DG + m + i
         for kind, i in self.config.structure.identified():
-            off = 1 + 2 * m if kind == "f" else 1 + 3 * m
-            fns[f"{kind}_hat[{i}]"] = lambda s, j=off + i - 1: float(s.diag[j])
-        fns["y_i"] = lambda s: float(s.xi[0])
-        fns["sensor_ok"] = lambda s: float(s.sensor_ok)
+            pos[f"{kind}_hat[{i}]"] = DG + (1 + 2 * m if kind == "f" else 1 + 3 * m) + i - 1
         if self.config.extended:
-            fns["sigma_hat"] = lambda s: float(s.xe[m])
-        fns["K_hat"] = lambda s: float(np.abs(s.K).sum())
-        self._output_fns = fns
-        return fns
+            pos["sigma_hat"] = XE + m
+        gather = [pos.get(name, NAN) for name in names]
+
+        def read(s: ControllerState) -> list:
+            base = [s.u, float(s.phase), (s.k - 1 - n_comm) * T, float(s.xi[0]), s.sensor_ok,
+                    sum(map(abs, s.K.ravel().tolist())), math.nan]
+            base += s.xe.tolist()
+            base += s.diag.tolist()
+            return [base[i] for i in gather]
+        return read
 
     def outputs(self, state: ControllerState) -> dict[str, float]:
         """Named outputs after the last step (FMU output names)."""
-        return {name: fn(state) for name, fn in self.output_functions().items()}
+        names = self.output_names()
+        return dict(zip(names, self.output_reader(names)(state)))
 
 
 def _assign(dst: ControllerState, src: ControllerState) -> None:
