@@ -45,7 +45,7 @@ static double bell(double x, double c, double a, double b)
     double t = s * s;
     if (t == 0.0) return 1.0;
     if (t > 1e100) return 0.0;
-    return 1.0 / (1.0 + pow(t, b));
+    return 1.0 / (1.0 + (b == 2.0 ? t * t : pow(t, b)));   /* as anfis.bell */
 }
 
 /* value of the network at x with consequents theta; returns NAN when every firing strength vanishes */

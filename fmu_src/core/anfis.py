@@ -48,7 +48,7 @@ def bell(x: float, c: float, a: float, b: float) -> tuple[float, float]:
     if t > 1e100:                      # far outside: mu underflows to 0 (and t**b would overflow)
         return 0.0, 0.0
     try:
-        tb = t**b
+        tb = t * t if b == 2.0 else t**b   # the common exponent exactly (as the kernel does)
     except OverflowError:              # a large exponent far from the centre: mu underflows to 0
         return 0.0, 0.0
     den = 1.0 + tb
