@@ -222,6 +222,7 @@ class NeuroFuzzyController(ProjectSlave):
         by_name = {v.name: vr for vr, v in self.vars.items()}
         self._out_slot = {by_name[name]: i for i, name in enumerate(self._out_names)}
         self._out_index = {name: i for i, name in enumerate(self._out_names)}
+        self._vr_u = by_name["u"]
 
     # -- registration ------------------------------------------------------------------------
     def _register_output(self, name: str):
@@ -305,6 +306,10 @@ class NeuroFuzzyController(ProjectSlave):
         self._flat_of = None
 
     def get_real(self, vrs):
+        st = self.state
+        if (len(vrs) == 1 and vrs[0] == self._vr_u and st is not None and self._read is not None
+                and st is not self._flat_of):
+            return [st.u]                     # the control alone: no need to gather the others
         values = self._outputs_now()
         if values is not None:
             slot = self._out_slot
