@@ -1,9 +1,12 @@
-"""Optional compiled kernel for the hot loop: observer (12) and identified system (4) integration.
+"""Optional compiled kernel of the controller step.
 
-The controller's reference implementation is numpy (:mod:`.observer`, :mod:`.anfis`); for the common
+The controller's reference implementation is numpy (:mod:`.stack` and its parts); for the common
 structure -- a known chain ``x_i' = f_i + g_i x_(i+1)`` (i < m) with the last equation identified, as in
-normal-form coordinates -- ``_kernel.c`` does the same arithmetic without Python overhead. It is
-compiled with the system C compiler (``cc -O2 -fPIC -shared -ffp-contract=off``, no fast-math) when
+normal-form coordinates -- ``_kernel.c`` does the same arithmetic without Python overhead: the
+observer (12), the identified system (4) and the last equation's ANFIS (:class:`KernelModel`), and,
+for filter identification with analytic backstepping, the whole ordinary step in one call
+(:class:`FastStep`: 6 us instead of about 1 ms on the paper configuration, benchmarks/bench.py). It is
+compiled with the system C compiler (:mod:`fmu_src.native`: no contraction, no fast-math) when
 first needed, into a per-user cache keyed by the source's hash, or shipped prebuilt next to this file
 (``nfbc build`` puts one into the controller FMU). Without a compiler, or with ``NFBC_KERNEL=0``, the
 numpy path runs: same results to rounding (tests/core/test_kernel.py: 1e-12 rad over the paper
@@ -12,14 +15,11 @@ scenarios).
 from __future__ import annotations
 
 import ctypes
-import hashlib
-import os
-import subprocess
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from .. import native
 from .structure import Identified
 
 __all__ = ["load", "KernelModel", "FastStep", "compile_kernel"]
@@ -31,50 +31,22 @@ _tried = False
 
 
 def compile_kernel(out: Path) -> Path:
-    """Compile ``_kernel.c`` into the shared library ``out`` (raises on failure)."""
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(f".{os.getpid()}.tmp")
-    cc = os.environ.get("CC", "cc")
-    subprocess.run([cc, "-O2", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math",
-                    "-o", str(tmp), str(_SRC), "-lm"], check=True, capture_output=True)
-    tmp.replace(out)
-    return out
-
-
-def _cached_path() -> Path:
-    digest = hashlib.sha256(_SRC.read_bytes()).hexdigest()[:16]
-    base = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "nfbc"
-    return base / f"_kernel-{digest}.so"
+    """Compile ``_kernel.c`` into the shared library ``out`` (raises on failure; see
+    :func:`fmu_src.native.compile_to`)."""
+    return native.compile_to(_SRC, out)
 
 
 def load():
-    """The kernel library, or None (disabled, no compiler, or not loadable)."""
+    """The kernel library, or None (disabled with ``NFBC_KERNEL=0``, no compiler, or not loadable;
+    :func:`fmu_src.native.load`)."""
     global _lib, _tried
-    if _tried:
-        return _lib
-    _tried = True
-    if os.environ.get("NFBC_KERNEL", "1") == "0":
-        return None
-    candidates = [_PREBUILT, _cached_path()]
-    for path in candidates:
-        if path.is_file():
-            try:
-                _lib = _bind(ctypes.CDLL(str(path)))
-                return _lib
-            except OSError:
-                continue
-    try:
-        path = compile_kernel(_cached_path())
-    except (OSError, subprocess.CalledProcessError):
+    if not _tried:
+        _tried = True
+        lib = native.load(_SRC, _PREBUILT)
         try:
-            path = compile_kernel(Path(tempfile.mkdtemp(prefix="nfbc-kernel-")) / "_kernel.so")
-        except (OSError, subprocess.CalledProcessError):
-            return None
-    try:
-        _lib = _bind(ctypes.CDLL(str(path)))
-    except OSError:
-        _lib = None
+            _lib = None if lib is None else _bind(lib)
+        except AttributeError:        # a stale library without the current entry points
+            _lib = None
     return _lib
 
 
