@@ -188,7 +188,7 @@ class CsvRecorder:
             for i, line in enumerate(f):
                 if i >= self._n_rows:
                     break
-                out.append(float(line.split(",")[j]))
+                out.append(float(line.split(",", j + 1)[j]))  # no split beyond column j
         return np.array(out, dtype=float)
 
 
