@@ -312,10 +312,18 @@ class NeuroFuzzyController(ProjectSlave):
             return [st.u]                     # the control alone: no need to gather the others
         values = self._outputs_now()
         if values is not None:
-            slot = self._out_slot
+            # outputs from the gathered list, any other Real (parameters, inputs: libcosim reads
+            # every variable after every step) from its getter; on any failure the general path
+            # gives pythonfmu's result or error
+            slot = self._out_slot.get
             try:
-                return [values[slot[vr]] for vr in vrs]
-            except (KeyError, TypeError):     # not only outputs: the general path
+                getters = (self._real_access or self._real_accessors())[0]
+                out = []
+                for vr in vrs:
+                    i = slot(vr)
+                    out.append(values[i] if i is not None else float(getters[vr]()))
+                return out
+            except Exception:
                 pass
         return super().get_real(vrs)
 
