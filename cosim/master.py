@@ -110,6 +110,11 @@ class _Batch:
             vrs.append(r.vr)
             pos.append(i)
 
+    @property
+    def grouped_positions(self) -> list[int]:
+        """Batch positions in the order of ``groups`` (types in first-seen order)."""
+        return [p for _vrs, pos in self.groups.values() for p in pos]
+
 
 _EXTRACTED: dict[tuple[str, str], Path] = {}
 
@@ -333,18 +338,23 @@ class FmuInstance:
         self.failed = _FMI2_ERROR
         return RunFailure(self.name, function, None, t, self._call_message() or _one_line(exc))
 
-    def reader(self, batch: _Batch) -> Callable[[float | None], list[Any]]:
+    def reader(self, batch: _Batch, grouped: bool = False) -> Callable[[float | None], list[Any]]:
         """``t -> self.get(batch, t)``, with the value-reference and value arrays made once.
 
         Calls the FMU's C functions directly (FMPy's ``getReal`` builds both arrays and checks the
         status in two Python frames per call); the values, their types and the failures
-        (:class:`RunFailure` with the FMU's message) are those of :meth:`get`.
+        (:class:`RunFailure` with the FMU's message) are those of :meth:`get`. With ``grouped``
+        the values come in the order of ``batch.grouped_positions`` (no reordering of a batch of
+        several types).
         """
         from fmpy.fmi2 import fmi2Boolean, fmi2Integer, fmi2Real, fmi2ValueReference
 
         functions = self._c_functions()
         ctypes_of = {"Real": fmi2Real, "Integer": fmi2Integer, "Boolean": fmi2Boolean}
         if functions is None or not batch.groups or any(k not in ctypes_of for k in batch.groups):
+            if grouped:
+                order = batch.grouped_positions
+                return lambda t: list(map(self.get(batch, t).__getitem__, order))
             return lambda t: self.get(batch, t)
         calls = []
         for kind, (vrs, pos) in batch.groups.items():
@@ -367,6 +377,21 @@ class FmuInstance:
                     raise self._failure(name, status, t)
                 return buf[:]
             return read
+
+        if grouped:
+            def read_grouped(t):
+                out: list[Any] = []
+                for name, fn, vr, n, buf, _pos in calls:
+                    self._current = []
+                    try:
+                        status = fn(component, vr, n, buf)
+                    except Exception as exc:
+                        raise self._failure(name, None, t, exc) from None
+                    if status > 1:
+                        raise self._failure(name, status, t)
+                    out += buf
+                return out
+            return read_grouped
 
         size = len(batch.refs)
 
@@ -574,7 +599,9 @@ def _gauss_seidel_step(fmus: dict[str, FmuInstance], w: _Wiring, order: list[str
     offsets, at = {}, 0
     for name, batch in w.rec.items():
         offsets[name], at = at, at + len(batch.refs)
-    pick = [offsets[inst] + i for inst, i in w.rec_pos]  # column -> index in the parts joined
+    # column -> index in the parts joined (each part in the order of its batch's groups)
+    where = {name: {p: k for k, p in enumerate(b.grouped_positions)} for name, b in w.rec.items()}
+    pick = [offsets[inst] + where[inst][i] for inst, i in w.rec_pos]
     write_row = recorder.write_row
 
     def transfer(src: str, sb: _Batch, dst: str, db: _Batch) -> Callable[[float], None]:
@@ -585,7 +612,7 @@ def _gauss_seidel_step(fmus: dict[str, FmuInstance], w: _Wiring, order: list[str
         return lambda t: write(read(t), t)
 
     def record(name: str) -> Callable[[float], None]:
-        read, i = fmus[name].reader(w.rec[name]), slot[name]
+        read, i = fmus[name].reader(w.rec[name], grouped=True), slot[name]
 
         def get(t):
             parts[i] = read(t)

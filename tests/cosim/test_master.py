@@ -289,3 +289,29 @@ def test_regression_fmu_message_attributed_by_instance_name(standins, write_scen
     assert "stand-in refuses the step at t=1" in outcome.message
     assert summary["fmu_messages"][-1]["instance"] == "f"
     assert "[error] f logStatusError: stand-in refuses" in (out / "messages.log").read_text()
+
+
+@pytest.mark.parametrize("algorithm", ["gauss-seidel", "jacobi"])
+@pytest.mark.parametrize("mode", [0, 1])
+def test_prepared_fmi_calls_equal_fmpys_wrappers(standins, write_scenario, tmp_path, monkeypatch,
+                                                 algorithm, mode):
+    # batches of several types (Integer n and mode among Reals), a failure at t = 1: the master's
+    # prepared calls and FMPy's wrappers (used when FMPy logs calls) give the same file and report
+    from cosim.master import FmuInstance
+
+    text = FAULTY.format(mode=mode).replace('variables = ["f.y", "src.y", "f.u"]',
+                                            'variables = ["f.y", "src.n", "f.mode", "src.y", '
+                                            '"f.u"]')
+    assert '"src.n"' in text
+    runs = {}
+    for prepared in (True, False):
+        if not prepared:
+            monkeypatch.setattr(FmuInstance, "_c_functions", lambda self: None)
+        out = tmp_path / str(prepared)
+        outcome, summary, res = run_text(text, standins, write_scenario, out, algorithm=algorithm)
+        runs[prepared] = ((out / "result.csv").read_bytes(), outcome.status, outcome.message,
+                          summary["steps_completed"])
+    assert runs[True] == runs[False]
+    assert runs[True][1] == "error" and "fmi2DoStep" in runs[True][2]
+    header = runs[True][0].decode().splitlines()[0]
+    assert header == '"time","f.y","n","mode","src.y","u"'
