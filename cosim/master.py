@@ -592,6 +592,9 @@ def _gauss_seidel_step(fmus: dict[str, FmuInstance], w: _Wiring, order: list[str
     inputs from the current outputs of their sources (faulted where the scenario says so), its
     recorded values before its doStep (or after it, for the instances in ``post``), its doStep;
     the row is written as soon as its last value is read (first, with no recorded variables).
+    A connection whose source values were all just read for the row, with no set or doStep of
+    that instance since, takes them from that read instead of asking the FMU again (FMI 2.0: a
+    get does not change the FMU, so it would return the same values).
     """
     ops: list[Callable[[float], None]] = []
     parts: list[Any] = [None] * len(w.rec)  # the recorded values of each instance, this step
@@ -604,8 +607,25 @@ def _gauss_seidel_step(fmus: dict[str, FmuInstance], w: _Wiring, order: list[str
     pick = [offsets[inst] + where[inst][i] for inst, i in w.rec_pos]
     write_row = recorder.write_row
 
+    fresh: set[str] = set()  # instances whose parts[] are current at this point of the step
+
+    def recorded(src: str, sb: _Batch) -> Callable[[float], list[Any]] | None:
+        """Read ``sb`` from the values just recorded of ``src``, if they hold all of it."""
+        if src not in fresh:
+            return None
+        known = {(r.vr, r.type): k for k, r in enumerate(w.rec[src].refs)}
+        if any((r.vr, r.type) not in known or r.type == "String" for r in sb.refs):
+            return None
+        i, order = slot[src], where[src]
+        index = [order[known[(r.vr, r.type)]] for r in sb.refs]
+        if len(index) == 1:
+            (k,) = index
+            return lambda t: [parts[i][k]]
+        return lambda t: [parts[i][k] for k in index]
+
     def transfer(src: str, sb: _Batch, dst: str, db: _Batch) -> Callable[[float], None]:
-        read, write = fmus[src].reader(sb), fmus[dst].writer(db)
+        read = recorded(src, sb) or fmus[src].reader(sb)
+        write = fmus[dst].writer(db)
         if (src, dst) in w.faults:
             deliver = w.deliver
             return lambda t: write(deliver(src, dst, read(t), t), t)
@@ -630,11 +650,14 @@ def _gauss_seidel_step(fmus: dict[str, FmuInstance], w: _Wiring, order: list[str
     for name in order:
         for src, sb, db in w.into.get(name, ()):
             ops.append(transfer(src, sb, name, db))
+            fresh.discard(name)
         for when in ("pre", "post"):
             if when == "post":
                 ops.append(fmus[name].stepper(h))
+                fresh.discard(name)
             if name in w.rec and (name in post) == (when == "post"):
                 ops.append(record(name))
+                fresh.add(name)
                 read_so_far += 1
                 if read_so_far == len(w.rec):
                     ops.append(row)
