@@ -147,13 +147,18 @@ class CsvRecorder:
         if len(values) != self._n_values:
             raise ValueError(f"row at t = {t} has {len(values)} values for "
                              f"{len(self.columns)} columns")
-        row = [float(t), *map(float, values)]
         pending = self._pending
-        pending.extend(row)
+        start = len(pending)
+        try:  # numbers go straight into the array (converted as float() would)
+            pending.append(float(t))
+            pending.extend(values)
+        except TypeError:  # something float() may still read (e.g. a numeric string), or not
+            del pending[start:]
+            pending.extend([float(t), *map(float, values)])
         for j, kept in self._kept_items:
-            kept.append(row[j])
+            kept.append(pending[start + j])
         self._n_rows += 1
-        self._last_time = row[0]
+        self._last_time = pending[start]
         if len(pending) >= self._width * self.flush_every:
             self.flush()
 
