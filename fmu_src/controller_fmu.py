@@ -315,14 +315,14 @@ class NeuroFuzzyController(ProjectSlave):
             # outputs from the gathered list, any other Real (parameters, inputs: libcosim reads
             # every variable after every step) from its getter; on any failure the general path
             # gives pythonfmu's result or error
-            slot = self._out_slot.get
+            slot = self._out_slot
+            try:
+                return [values[slot[vr]] for vr in vrs]
+            except KeyError:
+                pass
             try:
                 getters = (self._real_access or self._real_accessors())[0]
-                out = []
-                for vr in vrs:
-                    i = slot(vr)
-                    out.append(values[i] if i is not None else float(getters[vr]()))
-                return out
+                return [values[slot[vr]] if vr in slot else float(getters[vr]()) for vr in vrs]
             except Exception:
                 pass
         return super().get_real(vrs)
