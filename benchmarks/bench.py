@@ -117,8 +117,50 @@ def core_step(repeat: int, use_kernel: bool) -> dict:
 def _build_passthrough(out: Path) -> dict[str, Path]:
     from pythonfmu.builder import FmuBuilder
 
-    return {name: Path(FmuBuilder.build_FMU(HERE / "passthrough" / f"nfbc_bench_echo_{name}.py", dest=out))
-            for name in ("ctrl", "plant")}
+    return {f"{kind}_{name}": Path(FmuBuilder.build_FMU(
+                HERE / "passthrough" / f"nfbc_bench_{kind}_{name}.py", dest=out))
+            for kind in ("echo", "wide") for name in ("ctrl", "plant")}
+
+
+def _floor_scenario(path: Path, echo: dict, wide: bool, project: Path) -> Path:
+    """The pass-through floor of paper-100s: same steps and connections; with ``wide``, also the
+    same recorded traffic (each recorded Real/Integer of an FMU read from a pass-through output of
+    that type), else only plant.y and controller.u."""
+    from cosim.scenario import load_scenario
+    from fmpy import read_model_description
+
+    record = ['"plant.y"', '"controller.u"']
+    if wide:
+        sc = load_scenario("paper-100s", root=project)
+        types = {}
+        for f in sc.fmus:
+            md = read_model_description(str(f.path))
+            types[f.name] = {v.name: v.type for v in md.modelVariables}
+        count = {"Real": 0, "Integer": 0}
+        record = []
+        for inst, var in sc.record.variables:
+            if (inst, var) in (("plant", "y"), ("controller", "u")):
+                record.append(f'"{inst}.{var}"')
+                continue
+            kind = types[inst][var]
+            key = f"{inst}{kind}"
+            count[key] = count.get(key, 0) + 1
+            record.append(f'"{inst}.{"r" if kind == "Real" else "i"}[{count[key]}]"')
+    kind = "wide" if wide else "echo"
+    path.write_text(f"""description = "benchmark floor: two pass-through FMUs"
+start_time = -10.0
+stop_time = 100.0
+step = 0.01
+order = ["controller", "plant"]
+connections = [{{ from = "plant.y", to = "controller.y" }}, {{ from = "controller.u", to = "plant.u" }}]
+[fmus.controller]
+path = "{echo[f'{kind}_ctrl']}"
+[fmus.plant]
+path = "{echo[f'{kind}_plant']}"
+[record]
+variables = [{", ".join(record)}]
+""")
+    return path
 
 
 def fmu_round_trip(fmu: Path, repeat: int, n: int = 2000, start: float = -10.0,
@@ -217,7 +259,7 @@ def main(argv=None) -> int:
         print(f"   {res['fmu_controller_us']:8.1f} us tracking, "
               f"{res['fmu_controller_commissioning_us']:8.1f} us commissioning")
         print("3. floor: pass-through pythonfmu FMU, same round trip")
-        res["fmu_passthrough_us"] = fmu_round_trip(echo["ctrl"], args.repeat)
+        res["fmu_passthrough_us"] = fmu_round_trip(echo["echo_ctrl"], args.repeat)
         print(f"   {res['fmu_passthrough_us']:8.1f} us")
         print("4. paper-100s from the two FMUs, wall including loading")
         engines = ["fmpy"] + ([] if args.quick else ["libcosim"])
@@ -227,25 +269,16 @@ def main(argv=None) -> int:
             print(f"   {engine:8s}: {r['wall_s']:6.2f} s for {r['steps']} steps "
                   f"({r['simulated_s']:.0f} s simulated): x{r['real_time_factor']:.1f} real time, {r['status']}")
         print("5. the same number of steps on two pass-through FMUs (FMPy)")
-        scen = tmp / "echo.toml"
-        scen.write_text(f"""description = "benchmark floor: two pass-through FMUs"
-start_time = -10.0
-stop_time = 100.0
-step = 0.01
-order = ["controller", "plant"]
-connections = [{{ from = "plant.y", to = "controller.y" }}, {{ from = "controller.u", to = "plant.u" }}]
-[fmus.controller]
-path = "{echo['ctrl']}"
-[fmus.plant]
-path = "{echo['plant']}"
-[record]
-variables = ["plant.y", "controller.u"]
-""")
-        r = cosim_wall(str(scen), root, "fmpy")
-        res["cosim_passthrough"] = r
-        ratio = res["cosim_fmpy"]["wall_s"] / r["wall_s"]
-        res["ratio_cosim_to_passthrough"] = ratio
-        print(f"   {r['wall_s']:6.2f} s; ratio paper-100s / pass-through = {ratio:.2f}")
+        for wide, key, what in ((False, "cosim_passthrough", "recording plant.y and controller.u"),
+                                (True, "cosim_passthrough_same_traffic",
+                                 "recording as many values of each type as paper-100s")):
+            scen = _floor_scenario(tmp / f"floor_{key}.toml", echo, wide, root)
+            r = cosim_wall(str(scen), root, "fmpy")
+            res[key] = r
+            ratio = res["cosim_fmpy"]["wall_s"] / r["wall_s"]
+            res[f"ratio_cosim_to_{key[6:]}"] = ratio
+            print(f"   {r['wall_s']:6.2f} s {what}; ratio paper-100s / floor = {ratio:.2f}")
+        res["ratio_cosim_to_passthrough"] = res.pop("ratio_cosim_to_passthrough")
     out = HERE / "results.json"
     out.write_text(json.dumps(res, indent=2) + "\n")
     print(f"written {out}")
