@@ -218,6 +218,24 @@ def cosim_wall(scenario: str, root: Path, engine: str, fmus: dict | None = None)
             "real_time_factor": simulated / wall, "status": outcome.status}
 
 
+def cosim_fresh_process(scenario: str, root: Path) -> dict:
+    """Wall time of ``nfbc run`` of one scenario in a new interpreter: start-up, imports (numpy,
+    scipy, FMPy), FMU loading, the run and its result files, as a user's one-off run costs."""
+    import subprocess
+
+    text = (ROOT / "cosim" / "scenarios" / f"{scenario}.toml").read_text()
+    with tempfile.TemporaryDirectory() as d:
+        file = Path(d) / f"{scenario}.toml"          # the FMUs built for this benchmark
+        file.write_text(text.replace('path = "dist/', f'path = "{root / "dist"}/'))
+        t0 = time.perf_counter()
+        proc = subprocess.run([sys.executable, "-m", "cosim.cli", "run", str(file), "--out",
+                               str(Path(d) / "run"), "--quiet", "--no-figures"], cwd=ROOT,
+                              capture_output=True, text=True)
+        wall = time.perf_counter() - t0
+    return {"wall_s": wall, "status": "ok" if proc.returncode == 0 else
+            f"failed: {proc.stderr.strip().splitlines()[-1:] or proc.returncode}"}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=5)
@@ -268,6 +286,9 @@ def main(argv=None) -> int:
             res[f"cosim_{engine}"] = r
             print(f"   {engine:8s}: {r['wall_s']:6.2f} s for {r['steps']} steps "
                   f"({r['simulated_s']:.0f} s simulated): x{r['real_time_factor']:.1f} real time, {r['status']}")
+        r = cosim_fresh_process("paper-100s", root)
+        res["cosim_fmpy_fresh_process"] = r
+        print(f"   fmpy, a new process (`nfbc run`, imports included): {r['wall_s']:6.2f} s, {r['status']}")
         print("5. the same number of steps on two pass-through FMUs (FMPy)")
         for wide, key, what in ((False, "cosim_passthrough", "recording plant.y and controller.u"),
                                 (True, "cosim_passthrough_same_traffic",
