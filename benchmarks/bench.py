@@ -10,7 +10,9 @@ Prints, in one run on one machine, medians over repeated runs of:
 3. the floor: the same round trip on a trivial pass-through pythonfmu FMU built here;
 4. the paper 100-s scenario co-simulated from the two FMUs, wall time including loading, through
    FMPy and through libcosim, as a real-time factor (simulated s per wall s);
-5. the ratio of (4) to the same number of steps on two pass-through FMUs (the FMU boundary's limit).
+5. the ratio of (4) to the same number of steps on two pass-through FMUs (the FMU boundary's limit):
+   a floor recording only y and u, a floor recording as many values as paper-100s, and paper-100s
+   recording only y and u against the first (like for like both ways).
 
 and writes them to ``benchmarks/results.json``. Not a test: figures depend on the machine and its load.
 
@@ -300,6 +302,21 @@ def main(argv=None) -> int:
             res[f"ratio_cosim_to_{key[6:]}"] = ratio
             print(f"   {r['wall_s']:6.2f} s {what}; ratio paper-100s / floor = {ratio:.2f}")
         res["ratio_cosim_to_passthrough"] = res.pop("ratio_cosim_to_passthrough")
+        # like for like the other way round: paper-100s recording only what the y/u floor records
+        import re
+
+        text = (ROOT / "cosim" / "scenarios" / "paper-100s.toml").read_text()
+        text = re.sub(r"\[record\]\nvariables = \[.*?\]\n",
+                      '[record]\nvariables = ["plant.y", "controller.u"]\n', text, flags=re.S)
+        text = text.replace('path = "dist/', f'path = "{root / "dist"}/')
+        yu = tmp / "paper-100s-yu.toml"
+        yu.write_text(text)
+        r = cosim_wall(str(yu), root, "fmpy")
+        res["cosim_fmpy_recording_y_u"] = r
+        ratio = r["wall_s"] / res["cosim_passthrough"]["wall_s"]
+        res["ratio_cosim_recording_y_u_to_passthrough"] = ratio
+        print(f"   paper-100s recording only plant.y and controller.u: {r['wall_s']:6.2f} s; "
+              f"ratio to the y/u floor = {ratio:.2f}")
     out = HERE / "results.json"
     out.write_text(json.dumps(res, indent=2) + "\n")
     print(f"written {out}")
