@@ -302,6 +302,14 @@ def main(argv=None) -> int:
             res[f"ratio_cosim_to_{key[6:]}"] = ratio
             print(f"   {r['wall_s']:6.2f} s {what}; ratio paper-100s / floor = {ratio:.2f}")
         res["ratio_cosim_to_passthrough"] = res.pop("ratio_cosim_to_passthrough")
+        if not args.quick:       # libcosim's own floor: its stepping of two pythonfmu FMUs
+            scen = _floor_scenario(tmp / "floor_libcosim.toml", echo, False, root)
+            r = cosim_wall(str(scen), root, "libcosim")
+            res["cosim_passthrough_libcosim"] = r
+            ratio = res["cosim_libcosim"]["wall_s"] / r["wall_s"]
+            res["ratio_cosim_to_passthrough_libcosim"] = ratio
+            print(f"   libcosim: {r['wall_s']:6.2f} s for the y/u floor; ratio paper-100s / floor "
+                  f"= {ratio:.2f}")
         # like for like the other way round: paper-100s recording only what the y/u floor records
         import re
 
