@@ -48,25 +48,30 @@ static double bell(double x, double c, double a, double b)
     return 1.0 / (1.0 + (b == 2.0 ? t * t : pow(t, b)));   /* as anfis.bell */
 }
 
-/* value of the network at x with consequents theta; returns NAN when every firing strength vanishes */
-static double anfis_value(const anfis_t *a, const double *x, const double *theta)
+static double dot(const double *a, const double *b, int n)
 {
-    double W[MAXR];
-    double S = 0.0;
+    double s = 0.0;
+    for (int i = 0; i < n; ++i) s += a[i] * b[i];
+    return s;
+}
+
+/* Firing strengths W (unnormalised) and their sum S of a network at x, and its consequent inputs
+ * q; returns 1 if every firing strength vanishes. */
+static int anfis_layers(const anfis_t *a, const double *x, double *W, double *S, double *q)
+{
+    *S = 0.0;
     if (a->P == 0) {
         W[0] = 1.0;
-        S = 1.0;
+        *S = 1.0;
     } else {
         double mu[MAXR];
-        int off = 0;
-        /* memberships of every premise, in order */
-        int base[MAXN];
-        for (int p = 0; p < a->P; ++p) {
+        int base[MAXN], off = 0;
+        for (int p = 0; p < a->P; ++p) {       /* memberships of every premise, in order */
             base[p] = off;
             double xv = x[a->sig[p]];
             for (int j = 0; j < a->nmf[p]; ++j) {
-                const double *m = a->mf + 3 * (off + j);
-                mu[off + j] = bell(xv, m[0], m[1], m[2]);
+                const double *mf = a->mf + 3 * (off + j);
+                mu[off + j] = bell(xv, mf[0], mf[1], mf[2]);
             }
             off += a->nmf[p];
         }
@@ -74,11 +79,10 @@ static double anfis_value(const anfis_t *a, const double *x, const double *theta
             double w = mu[base[0] + a->combos[r * a->P]];
             for (int p = 1; p < a->P; ++p) w *= mu[base[p] + a->combos[r * a->P + p]];
             W[r] = w;
-            S += w;
+            *S += w;
         }
-        if (!(S > 0.0)) return NAN;
+        if (!(*S > 0.0)) return 1;
     }
-    double q[MAXN];
     int nc = a->nc;
     if (a->order == 0) {
         q[0] = 1.0;
@@ -86,6 +90,30 @@ static double anfis_value(const anfis_t *a, const double *x, const double *theta
         for (int l = 0; l < nc - 1; ++l) q[l] = x[a->cons_idx[l]] * a->cons_scale[l];
         q[nc - 1] = 1.0;
     }
+    return 0;
+}
+
+/* ANFIS regressor (rule-major) of a network at x into out; returns 1 if the firing strengths
+ * vanish. */
+static int anfis_regressor(const anfis_t *a, const double *x, double *out)
+{
+    double W[MAXR], S, q[MAXN];
+    if (anfis_layers(a, x, W, &S, q)) return 1;
+    int nc = a->nc;
+    for (int r = 0; r < a->R; ++r) {
+        double wbar = W[r] / S;
+        for (int l = 0; l < nc; ++l) out[r * nc + l] = a->output_scale * (wbar * q[l]);
+    }
+    return 0;
+}
+
+/* value of the network at x with consequents theta (regressor . theta, in the regressor's order);
+ * NAN when every firing strength vanishes */
+static double anfis_value(const anfis_t *a, const double *x, const double *theta)
+{
+    double W[MAXR], S, q[MAXN];
+    if (anfis_layers(a, x, W, &S, q)) return NAN;
+    int nc = a->nc;
     double f = 0.0;
     for (int r = 0; r < a->R; ++r) {
         double wbar = W[r] / S;
@@ -263,12 +291,6 @@ enum { S_XE, S_THETA, S_P, S_WY, S_WU, S_WR, S_K, S_MEM, S_DIAG, S_XI, S_COUNT }
 /* scalars in/out */
 enum { C_K, C_YPREV, C_U, C_IDLEVEL, C_IDQUIET, C_KCHANGE, C_PHASE, C_PDIM, C_COUNT };
 
-static double dot(const double *a, const double *b, int n)
-{
-    double s = 0.0;
-    for (int i = 0; i < n; ++i) s += a[i] * b[i];
-    return s;
-}
 
 /* Cholesky test: does the symmetric A (n x n) have a Cholesky factor (all pivots > 0)? */
 static int cholesky_ok(const double *A, int n, double *L)
@@ -428,7 +450,7 @@ static int symmetric_eig(double *A, int n, double *w, double *V)
 static int clip_eigenvalues(double *P, int n, double pmin, double pmax)
 {
     static __thread double S[MAXP * MAXP], L[MAXP * MAXP], V[MAXP * MAXP];
-    double w[MAXP], wc[MAXP];
+    double w[MAXP] = {0}, wc[MAXP];
     for (int i = 0; i < n; ++i)
         for (int j = 0; j < n; ++j) S[i * n + j] = 0.5 * (P[i * n + j] + P[j * n + i]);
     int inside = 1;
@@ -528,49 +550,6 @@ static int rls_update(double *theta, double *P, const double *phi_in, double tar
             if (theta[i] < lower[i]) theta[i] = lower[i];
             if (theta[i] > upper[i]) theta[i] = upper[i];
         }
-    return 0;
-}
-
-/* ANFIS regressor (rule-major) of a network at x into out; returns 1 if the firing strengths
- * vanish. */
-static int anfis_regressor(const anfis_t *a, const double *x, double *out)
-{
-    double W[MAXR], S = 0.0;
-    if (a->P == 0) {
-        W[0] = 1.0;
-        S = 1.0;
-    } else {
-        double mu[MAXR];
-        int base[MAXN], off = 0;
-        for (int p = 0; p < a->P; ++p) {
-            base[p] = off;
-            double xv = x[a->sig[p]];
-            for (int j = 0; j < a->nmf[p]; ++j) {
-                const double *mf = a->mf + 3 * (off + j);
-                mu[off + j] = bell(xv, mf[0], mf[1], mf[2]);
-            }
-            off += a->nmf[p];
-        }
-        for (int r = 0; r < a->R; ++r) {
-            double w = mu[base[0] + a->combos[r * a->P]];
-            for (int p = 1; p < a->P; ++p) w *= mu[base[p] + a->combos[r * a->P + p]];
-            W[r] = w;
-            S += w;
-        }
-        if (!(S > 0.0)) return 1;
-    }
-    double q[MAXN];
-    int nc = a->nc;
-    if (a->order == 0) {
-        q[0] = 1.0;
-    } else {
-        for (int l = 0; l < nc - 1; ++l) q[l] = x[a->cons_idx[l]] * a->cons_scale[l];
-        q[nc - 1] = 1.0;
-    }
-    for (int r = 0; r < a->R; ++r) {
-        double wbar = W[r] / S;
-        for (int l = 0; l < nc; ++l) out[r * nc + l] = a->output_scale * (wbar * q[l]);
-    }
     return 0;
 }
 

@@ -84,6 +84,13 @@ def _pack_anfis(net) -> tuple[np.ndarray, np.ndarray]:
     return np.array(ints, dtype=np.intc), np.array(dbl, dtype=float)
 
 
+def _fits(net) -> bool:
+    """Whether a network fits the kernel's fixed buffers (MAXR, MAXN in _kernel.c)."""
+    spec = net.spec
+    return (net.n_rules <= 256 and spec.n_consequent <= 16 and len(spec.premises) <= 16
+            and sum(m.size for m in spec.premises) <= 256)
+
+
 class KernelModel:
     """Descriptor of a chain structure for the kernel, built once per controller.
 
@@ -121,7 +128,8 @@ class KernelModel:
     def applies(structure, models) -> bool:
         """True for a known chain whose only identified equation is the last one."""
         return (structure.is_known_chain() and len(models) == 1 and models[0].i == structure.m
-                and structure.m <= 15)
+                and structure.m <= 15
+                and all(_fits(net) for net in (models[0].f_net, models[0].g_net) if net is not None))
 
     def observer_advance(self, theta: np.ndarray, xe: np.ndarray, y_prev: float, y_now: float,
                          u: float, T: float, nsub: int, open_loop: bool = False) -> int:
