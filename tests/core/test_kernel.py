@@ -153,3 +153,15 @@ def test_kernel_eigenvalue_clipping_equals_numpy(n):
         assert lib.nfbc_clip_eigenvalues(got.ctypes.data, n, 0.01, 1e4) == 0
         np.testing.assert_allclose(got, expected, rtol=0, atol=1e-13 * np.abs(expected).max())
         np.testing.assert_array_equal(got, got.T)
+
+
+def test_networks_beyond_the_kernel_buffers_are_left_to_numpy():
+    """17 x 17 = 289 grid rules exceed the kernel's 256: the kernel declines the network."""
+    from fmu_src.core.anfis import Anfis, AnfisSpec, MembershipSet
+
+    def net(n):
+        ms = MembershipSet(1, tuple(float(j) for j in range(n)), (1.0,) * n, (2.0,) * n)
+        ms2 = MembershipSet(2, tuple(float(j) for j in range(n)), (1.0,) * n, (2.0,) * n)
+        return Anfis(AnfisSpec(premises=(ms, ms2), consequent_signals=(1,)))
+    assert kernel._fits(net(16))              # 256 rules
+    assert not kernel._fits(net(17))          # 289 rules
