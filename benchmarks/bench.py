@@ -301,7 +301,6 @@ def main(argv=None) -> int:
             ratio = res["cosim_fmpy"]["wall_s"] / r["wall_s"]
             res[f"ratio_cosim_to_{key[6:]}"] = ratio
             print(f"   {r['wall_s']:6.2f} s {what}; ratio paper-100s / floor = {ratio:.2f}")
-        res["ratio_cosim_to_passthrough"] = res.pop("ratio_cosim_to_passthrough")
         if not args.quick:       # libcosim's own floor: its stepping of two pythonfmu FMUs
             scen = _floor_scenario(tmp / "floor_libcosim.toml", echo, False, root)
             r = cosim_wall(str(scen), root, "libcosim")
