@@ -243,7 +243,9 @@ class FastStep:
         self.sc = np.zeros(len(_SCALARS))
         self._fn = km.lib.nfbc_step
         self._c, self._sc = self.consts.ctypes.data, self.sc.ctypes.data
-        self._p_dim = {0: ints["n_params"], 1: ints["n_act"]}
+        self._p_dims = (ints["n_params"], ints["n_act"])   # the covariance of either phase
+        self._sizes = (ints["n"], ints["n_params"], None, N, N, cfg.ref_order, m * ctrl.n_w, m + 1,
+                       1 + 4 * m, m)
         self._cached = None
         self._table = None
         self._t_addr = 0
@@ -281,8 +283,12 @@ class FastStep:
                 or state.K is not c[6] or state.mem is not c[7] or state.diag is not c[8]
                 or state.xi is not c[9]):
             arrs = self._arrays(state)
-            if not all(a.flags.c_contiguous and a.dtype == np.float64 for a in arrs):
-                return None
+            if not (all(isinstance(a, np.ndarray) and a.flags.c_contiguous
+                        and a.dtype == np.float64 for a in arrs)
+                    and all(a.size == n for a, n in zip(arrs, self._sizes) if n is not None)
+                    and arrs[2].ndim == 2 and arrs[2].shape[0] == arrs[2].shape[1]
+                    and arrs[2].shape[0] in self._p_dims):
+                return None                   # not a state of this controller: the numpy path says so
             self._cached = arrs
             self._table = np.array([a.ctypes.data for a in arrs], dtype=np.uintp)
             self._t_addr = self._table.ctypes.data

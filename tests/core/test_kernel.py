@@ -165,3 +165,15 @@ def test_networks_beyond_the_kernel_buffers_are_left_to_numpy():
         return Anfis(AnfisSpec(premises=(ms, ms2), consequent_signals=(1,)))
     assert kernel._fits(net(16))              # 256 rules
     assert not kernel._fits(net(17))          # 289 rules
+
+
+@needs_kernel
+def test_a_state_of_another_configuration_is_declined_not_read():
+    """A state whose arrays do not have this controller's sizes (e.g. an FMU state of an m = 3
+    controller set into an m = 4 one) never reaches the kernel's fixed-size reads."""
+    big, small = Controller(default_config()), Controller(_dc_config())
+    state = small.initial_state()
+    for y in REFERENCE["b_y"][:50]:
+        small.step(state, float(y))
+    assert big.fast.step(state, 0.01, 0.0) is None
+    assert small.fast.step(state.copy(), 0.01, 0.0) is not None
