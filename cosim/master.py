@@ -584,8 +584,37 @@ def _post_step_readers(plan: Plan) -> set[str]:
     return {a.instance for a, b in plan.connections if pos[b.instance] > pos[a.instance]}
 
 
+def _early_readers(plan: Plan, w: _Wiring, post: set[str]) -> set[str]:
+    """Gauss-Seidel: the instances whose row values, read before their doStep, may as well be read
+    at the start of the step: each recorded variable is a parameter, or an output whose declared
+    dependencies (FMI 2.0 ModelStructure) include none of the inputs that the step's connections
+    set into the instance. Nothing else touches the instance before its doStep, so both reads give
+    the same values, and a connection from it then takes them from the one read."""
+    early = set()
+    for name, batch in w.rec.items():
+        if name in post:
+            continue
+        md = plan.models[name].md
+        set_into = {(r.vr, r.type) for _src, _sb, db in w.into.get(name, ()) for r in db.refs}
+        deps = {(u.variable.valueReference, u.variable.type): u.dependencies
+                for u in getattr(md, "outputs", None) or ()}
+        ok = True
+        for r in batch.refs:
+            if r.causality == "output":
+                d = deps.get((r.vr, r.type))
+                ok = d is not None and not any((v.valueReference, v.type) in set_into for v in d)
+            else:
+                ok = r.causality in ("parameter", "calculatedParameter")
+            if not ok:
+                break
+        if ok:
+            early.add(name)
+    return early
+
+
 def _gauss_seidel_step(fmus: dict[str, FmuInstance], w: _Wiring, order: list[str],
-                       post: set[str], h: float, recorder: Any) -> Callable[[float], None]:
+                       post: set[str], h: float, recorder: Any,
+                       early: set[str] = frozenset()) -> Callable[[float], None]:
     """One Gauss-Seidel step at ``t`` (after the events) as prepared calls, made once per run.
 
     The calls and the row are those of the loop this replaces: for each FMU in ``order``, its
@@ -594,7 +623,9 @@ def _gauss_seidel_step(fmus: dict[str, FmuInstance], w: _Wiring, order: list[str
     the row is written as soon as its last value is read (first, with no recorded variables).
     A connection whose source values were all just read for the row, with no set or doStep of
     that instance since, takes them from that read instead of asking the FMU again (FMI 2.0: a
-    get does not change the FMU, so it would return the same values).
+    get does not change the FMU, so it would return the same values). The instances in ``early``
+    (:func:`_early_readers`) are read for the row at the start of the step; the sets into them do
+    not change those values, and the row is still written at the same point of the step.
     """
     ops: list[Callable[[float], None]] = []
     parts: list[Any] = [None] * len(w.rec)  # the recorded values of each instance, this step
@@ -647,17 +678,23 @@ def _gauss_seidel_step(fmus: dict[str, FmuInstance], w: _Wiring, order: list[str
     if not w.rec:
         ops.append(lambda t: write_row(t, []))
     read_so_far = 0
+    early = [name for name in order if name in early and name in w.rec and name not in post]
+    for name in early:
+        ops.append(record(name))
+        fresh.add(name)
     for name in order:
         for src, sb, db in w.into.get(name, ()):
             ops.append(transfer(src, sb, name, db))
-            fresh.discard(name)
+            if name not in early:
+                fresh.discard(name)
         for when in ("pre", "post"):
             if when == "post":
                 ops.append(fmus[name].stepper(h))
                 fresh.discard(name)
             if name in w.rec and (name in post) == (when == "post"):
-                ops.append(record(name))
-                fresh.add(name)
+                if name not in early:
+                    ops.append(record(name))
+                    fresh.add(name)
                 read_so_far += 1
                 if read_so_far == len(w.rec):
                     ops.append(row)
@@ -719,7 +756,9 @@ def run_fmpy(plan: Plan, recorder: Any, progress: Progress | None = None) -> Run
                 for name in order:
                     fmus[name].do_step(t, h)
         else:
-            step = _gauss_seidel_step(fmus, w, order, _post_step_readers(plan), h, recorder)
+            post = _post_step_readers(plan)
+            step = _gauss_seidel_step(fmus, w, order, post, h, recorder,
+                                      _early_readers(plan, w, post))
         for k in range(n):
             t = t0 + k * h
             if k in events_at:

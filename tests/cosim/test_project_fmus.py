@@ -89,3 +89,35 @@ def test_paper_scenarios_through_fmpy_meet_the_tracking_figures(paper_runs):
     assert metrics.max_abs(e) <= 0.015
     assert metrics.chatter(u) <= 0.02
     assert metrics.max_abs(_e_u(b, 0.0)[2]) <= 5.0
+
+
+def test_plant_row_read_at_the_start_of_the_step_changes_nothing(project_root, tmp_path,
+                                                                 monkeypatch):
+    """The plant declares no direct feedthrough (ModelStructure dependencies=""): its row values are
+    read once at the start of the step and serve the connection y -> controller.y too. The file is
+    the same, byte for byte, as with the two reads at their own points, through a payload event."""
+    import cosim.master as master
+
+    sc = with_overrides(load_scenario("paper-payload", root=project_root), stop_time=15.5)
+    plan = bind(sc)
+    w = master._wiring(plan)
+    assert master._early_readers(plan, w, master._post_step_readers(plan)) == {"plant"}
+    run(plan, tmp_path / "early")
+    monkeypatch.setattr(master, "_early_readers", lambda *a: set())
+    run(plan, tmp_path / "late")
+    early = (tmp_path / "early" / "result.csv").read_bytes()
+    assert early == (tmp_path / "late" / "result.csv").read_bytes()
+    assert len(early.splitlines()) == 1 + 2550
+
+
+def test_recording_an_input_that_the_step_sets_keeps_the_late_read(project_root):
+    """plant.u is set by the connection from the controller: the plant's row must be read after
+    it, so the plant is not an early reader."""
+    import cosim.master as master
+
+    sc = load_scenario("paper-100s", root=project_root)
+    sc = type(sc)(**{**sc.__dict__, "record": type(sc.record)(
+        variables=sc.record.variables + (("plant", "u"),))})
+    plan = bind(sc)
+    w = master._wiring(plan)
+    assert master._early_readers(plan, w, master._post_step_readers(plan)) == set()
