@@ -310,7 +310,17 @@ static int cholesky_ok(const double *A, int n, double *L)
     return 1;
 }
 
-/* Eigenvalues w and eigenvectors (columns of V) of the symmetric A (n x n, row-major; destroyed),
+/* sqrt(a^2 + b^2): directly when the squares can neither overflow nor underflow, else the C
+ * library's hypot (correctly rounded but several times slower, which the QL sweeps notice) */
+static double pythag(double a, double b)
+{
+    double x = fabs(a), y = fabs(b);
+    if (x < 1e150 && y < 1e150 && (x == 0.0 || x > 1e-150) && (y == 0.0 || y > 1e-150))
+        return sqrt(x * x + y * y);
+    return hypot(a, b);
+}
+
+/* Eigenvalues w and eigenvectors (rows of V) of the symmetric A (n x n, row-major; destroyed),
  * by Householder reduction to tridiagonal form and the implicit QL algorithm (the EISPACK routines
  * tred2 and tql2; Wilkinson and Reinsch, Handbook for Automatic Computation II, 1971). Returns 1
  * if QL does not converge. */
@@ -389,7 +399,14 @@ static int symmetric_eig(double *A, int n, double *w, double *V)
     }
     VV(n - 1, n - 1) = 1.0;
     e[0] = 0.0;
-    /* tql2: implicit QL on the tridiagonal (d, e), rotations applied to V */
+    /* from here on V holds the vectors in its rows (contiguous rotations below) */
+    for (int i = 0; i < n; ++i)
+        for (int j = i + 1; j < n; ++j) {
+            double t_ = VV(i, j);
+            VV(i, j) = VV(j, i);
+            VV(j, i) = t_;
+        }
+    /* tql2: implicit QL on the tridiagonal (d, e), rotations applied to the rows of V */
     for (int i = 1; i < n; ++i) e[i - 1] = e[i];
     e[n - 1] = 0.0;
     double f = 0.0, tst1 = 0.0;
@@ -405,7 +422,7 @@ static int symmetric_eig(double *A, int n, double *w, double *V)
                 if (++iter > 60) return 1;
                 double g = d[l];
                 double p = (d[l + 1] - g) / (2.0 * e[l]);
-                double r = hypot(p, 1.0);
+                double r = pythag(p, 1.0);
                 if (p < 0) r = -r;
                 d[l] = e[l] / (p + r);
                 d[l + 1] = e[l] * (p + r);
@@ -421,16 +438,17 @@ static int symmetric_eig(double *A, int n, double *w, double *V)
                     s2 = s;
                     g = c * e[i];
                     h = c * p;
-                    r = hypot(p, e[i]);
+                    r = pythag(p, e[i]);
                     e[i + 1] = s * r;
                     s = e[i] / r;
                     c = p / r;
                     p = c * d[i] - s * g;
                     d[i + 1] = h + s * (c * g + s * d[i]);
+                    double *vi = V + i * n, *vi1 = V + (i + 1) * n;
                     for (int k = 0; k < n; ++k) {
-                        h = VV(k, i + 1);
-                        VV(k, i + 1) = s * VV(k, i) + c * h;
-                        VV(k, i) = c * VV(k, i) - s * h;
+                        h = vi1[k];
+                        vi1[k] = s * vi[k] + c * h;
+                        vi[k] = c * vi[k] - s * h;
                     }
                 }
                 p = -s * s2 * c3 * el1 * e[l] / dl1;
@@ -449,7 +467,7 @@ static int symmetric_eig(double *A, int n, double *w, double *V)
 /* rls.clip_eigenvalues in place: P symmetrised, its eigenvalues clipped to [pmin, pmax]. */
 static int clip_eigenvalues(double *P, int n, double pmin, double pmax)
 {
-    static __thread double S[MAXP * MAXP], L[MAXP * MAXP], V[MAXP * MAXP];
+    double S[n * n], L[n * n], V[n * n];      /* n <= MAXP */
     double w[MAXP] = {0}, wc[MAXP];
     for (int i = 0; i < n; ++i)
         for (int j = 0; j < n; ++j) S[i * n + j] = 0.5 * (P[i * n + j] + P[j * n + i]);
@@ -484,7 +502,7 @@ static int clip_eigenvalues(double *P, int n, double pmin, double pmax)
     for (int i = 0; i < n; ++i)
         for (int j = 0; j < n; ++j) {
             double q = 0.0;
-            for (int c = 0; c < nc; ++c) q += (V[i * n + idx[c]] * wc[c]) * V[j * n + idx[c]];
+            for (int c = 0; c < nc; ++c) q += (V[idx[c] * n + i] * wc[c]) * V[idx[c] * n + j];
             L[i * n + j] = S[i * n + j] + q;
         }
     for (int i = 0; i < n; ++i)
@@ -597,7 +615,7 @@ int nfbc_step(const void *const *kc, double *const *S, double *sc, double y, dou
     /* work copies: nothing in S changes unless the step succeeds */
     double xe[MAXN], theta[MAXP], wy[MAXN], wu[MAXN], wr[MAXN], K[MAXN], mem[MAXN + 1];
     double xi[MAXN], diag[4 * MAXN + 1];
-    static __thread double P[MAXP * MAXP];
+    double P[MAXP * MAXP];
     const int nw = si[I_NW];
     memcpy(xe, S[S_XE], sizeof(double) * n);
     memcpy(theta, S[S_THETA], sizeof(double) * np_);
