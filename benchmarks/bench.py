@@ -8,15 +8,16 @@ Prints, in one run on one machine, medians over repeated runs of:
 2. the controller FMU's step under FMPy (setReal y, doStep, getReal u) in us, tracking (and
    commissioning);
 3. the floor: the same round trip on a trivial pass-through pythonfmu FMU built here;
-4. the paper 100-s scenario co-simulated from the two FMUs, wall time including loading, through
-   FMPy and through libcosim, as a real-time factor (simulated s per wall s);
+4. the paper 100-s scenario co-simulated from the two FMUs, wall time including loading (instantiation
+   and initialisation; also the first run in the process, which unpacks and imports, and a run in a
+   new interpreter), through FMPy and through libcosim, as a real-time factor (simulated s per wall s);
 5. the ratio of (4) to the same number of steps on two pass-through FMUs (the FMU boundary's limit):
    a floor recording only y and u, a floor recording as many values as paper-100s, and paper-100s
    recording only y and u against the first (like for like both ways).
 
 and writes them to ``benchmarks/results.json``. Not a test: figures depend on the machine and its load.
 
-    .venv/bin/python benchmarks/bench.py [--repeat N] [--quick]
+    .venv/bin/python benchmarks/bench.py [--repeat N] [--cosim-repeat N] [--quick]
 """
 from __future__ import annotations
 
@@ -242,6 +243,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--quick", action="store_true", help="skip the libcosim co-simulation")
+    ap.add_argument("--cosim-repeat", type=int, default=5,
+                    help="repetitions of each FMPy co-simulation (interleaved)")
     args = ap.parse_args(argv)
     from cosim.build import build_fmus
 
@@ -281,49 +284,70 @@ def main(argv=None) -> int:
         print("3. floor: pass-through pythonfmu FMU, same round trip")
         res["fmu_passthrough_us"] = fmu_round_trip(echo["echo_ctrl"], args.repeat)
         print(f"   {res['fmu_passthrough_us']:8.1f} us")
-        print("4. paper-100s from the two FMUs, wall including loading")
-        engines = ["fmpy"] + ([] if args.quick else ["libcosim"])
-        for engine in engines:
-            r = cosim_wall("paper-100s", root, engine)
-            res[f"cosim_{engine}"] = r
-            print(f"   {engine:8s}: {r['wall_s']:6.2f} s for {r['steps']} steps "
-                  f"({r['simulated_s']:.0f} s simulated): x{r['real_time_factor']:.1f} real time, {r['status']}")
-        r = cosim_fresh_process("paper-100s", root)
-        res["cosim_fmpy_fresh_process"] = r
-        print(f"   fmpy, a new process (`nfbc run`, imports included): {r['wall_s']:6.2f} s, {r['status']}")
-        print("5. the same number of steps on two pass-through FMUs (FMPy)")
-        for wide, key, what in ((False, "cosim_passthrough", "recording plant.y and controller.u"),
-                                (True, "cosim_passthrough_same_traffic",
-                                 "recording as many values of each type as paper-100s")):
-            scen = _floor_scenario(tmp / f"floor_{key}.toml", echo, wide, root)
-            r = cosim_wall(str(scen), root, "fmpy")
-            res[key] = r
-            ratio = res["cosim_fmpy"]["wall_s"] / r["wall_s"]
-            res[f"ratio_cosim_to_{key[6:]}"] = ratio
-            print(f"   {r['wall_s']:6.2f} s {what}; ratio paper-100s / floor = {ratio:.2f}")
-        if not args.quick:       # libcosim's own floor: its stepping of two pythonfmu FMUs
-            scen = _floor_scenario(tmp / "floor_libcosim.toml", echo, False, root)
-            r = cosim_wall(str(scen), root, "libcosim")
-            res["cosim_passthrough_libcosim"] = r
-            ratio = res["cosim_libcosim"]["wall_s"] / r["wall_s"]
-            res["ratio_cosim_to_passthrough_libcosim"] = ratio
-            print(f"   libcosim: {r['wall_s']:6.2f} s for the y/u floor; ratio paper-100s / floor "
-                  f"= {ratio:.2f}")
-        # like for like the other way round: paper-100s recording only what the y/u floor records
+        # 4 and 5: the FMPy co-simulations, interleaved and repeated (the machine's speed drifts;
+        # a ratio is taken within each repetition, between runs made back to back)
         import re
 
         text = (ROOT / "cosim" / "scenarios" / "paper-100s.toml").read_text()
         text = re.sub(r"\[record\]\nvariables = \[.*?\]\n",
                       '[record]\nvariables = ["plant.y", "controller.u"]\n', text, flags=re.S)
-        text = text.replace('path = "dist/', f'path = "{root / "dist"}/')
         yu = tmp / "paper-100s-yu.toml"
-        yu.write_text(text)
-        r = cosim_wall(str(yu), root, "fmpy")
-        res["cosim_fmpy_recording_y_u"] = r
-        ratio = r["wall_s"] / res["cosim_passthrough"]["wall_s"]
-        res["ratio_cosim_recording_y_u_to_passthrough"] = ratio
-        print(f"   paper-100s recording only plant.y and controller.u: {r['wall_s']:6.2f} s; "
-              f"ratio to the y/u floor = {ratio:.2f}")
+        yu.write_text(text.replace('path = "dist/', f'path = "{root / "dist"}/'))
+        cases = {"cosim_fmpy": "paper-100s",
+                 "cosim_passthrough": str(_floor_scenario(tmp / "floor.toml", echo, False, root)),
+                 "cosim_passthrough_same_traffic": str(_floor_scenario(tmp / "floor_wide.toml", echo,
+                                                                      True, root)),
+                 "cosim_fmpy_recording_y_u": str(yu)}
+        runs = {key: [] for key in cases}
+        # the first run of each in this process also unpacks its FMUs and imports their code
+        cold = {key: cosim_wall(scen, root, "fmpy")["wall_s"] for key, scen in cases.items()}
+        for _ in range(args.cosim_repeat):
+            for key, scen in cases.items():
+                runs[key].append(cosim_wall(scen, root, "fmpy"))
+        for key, rs in runs.items():
+            walls = [r["wall_s"] for r in rs]
+            res[key] = {**rs[0], "wall_s": statistics.median(walls), "wall_s_runs": walls,
+                        "wall_s_first_in_process": cold[key],
+                        "real_time_factor": rs[0]["simulated_s"] / statistics.median(walls),
+                        "status": ",".join(sorted({r["status"] for r in rs}))}
+
+        def ratio(num: str, den: str) -> dict:
+            per = [a["wall_s"] / b["wall_s"] for a, b in zip(runs[num], runs[den])]
+            return {"median": statistics.median(per), "min": min(per), "max": max(per)}
+
+        print(f"4. paper-100s from the two FMUs, wall including loading (median of "
+              f"{args.cosim_repeat} runs)")
+        r = res["cosim_fmpy"]
+        print(f"   fmpy    : {r['wall_s']:6.2f} s for {r['steps']} steps ({r['simulated_s']:.0f} s "
+              f"simulated): x{r['real_time_factor']:.1f} real time, {r['status']} "
+              f"(runs {min(r['wall_s_runs']):.2f}-{max(r['wall_s_runs']):.2f} s; the first in this "
+              f"process, unpacking the FMUs and importing their code: {r['wall_s_first_in_process']:.2f} s)")
+        if not args.quick:
+            r = res["cosim_libcosim"] = cosim_wall("paper-100s", root, "libcosim")
+            print(f"   libcosim: {r['wall_s']:6.2f} s for {r['steps']} steps "
+                  f"({r['simulated_s']:.0f} s simulated): x{r['real_time_factor']:.1f} real time, "
+                  f"{r['status']}")
+        r = res["cosim_fmpy_fresh_process"] = cosim_fresh_process("paper-100s", root)
+        print(f"   fmpy, a new process (`nfbc run`, imports included): {r['wall_s']:6.2f} s, {r['status']}")
+        print("5. the same number of steps on two pass-through FMUs (FMPy; ratios within each "
+              "repetition: median, min-max)")
+        for key, what, num, den in (
+                ("ratio_cosim_to_passthrough", "paper-100s / floor recording plant.y and controller.u",
+                 "cosim_fmpy", "cosim_passthrough"),
+                ("ratio_cosim_to_passthrough_same_traffic", "paper-100s / floor recording as many "
+                 "values of each type as paper-100s", "cosim_fmpy", "cosim_passthrough_same_traffic"),
+                ("ratio_cosim_recording_y_u_to_passthrough", "paper-100s recording only plant.y and "
+                 "controller.u / the y-u floor", "cosim_fmpy_recording_y_u", "cosim_passthrough")):
+            q = res[key] = ratio(num, den)
+            print(f"   {what}: {q['median']:.2f} ({q['min']:.2f}-{q['max']:.2f}); floor "
+                  f"{res[den]['wall_s']:.2f} s")
+        if not args.quick:       # libcosim's own floor: its stepping of two pythonfmu FMUs
+            r = res["cosim_passthrough_libcosim"] = cosim_wall(cases["cosim_passthrough"], root,
+                                                               "libcosim")
+            q = res["ratio_cosim_to_passthrough_libcosim"] = \
+                res["cosim_libcosim"]["wall_s"] / r["wall_s"]
+            print(f"   libcosim: {r['wall_s']:6.2f} s for the y/u floor; ratio paper-100s / floor "
+                  f"= {q:.2f}")
     out = HERE / "results.json"
     out.write_text(json.dumps(res, indent=2) + "\n")
     print(f"written {out}")
