@@ -1,4 +1,6 @@
 """The compiled kernel gives the numpy path's numbers; speed never changes results."""
+import os
+
 import numpy as np
 import pytest
 
@@ -177,3 +179,28 @@ def test_a_state_of_another_configuration_is_declined_not_read():
         small.step(state, float(y))
     assert big.fast.step(state, 0.01, 0.0) is None
     assert small.fast.step(state.copy(), 0.01, 0.0) is not None
+
+
+@needs_kernel
+def test_kernel_flags_do_not_change_the_bits(tmp_path, monkeypatch):
+    """native.CFLAGS (-O3) and -O2 give the same controls bit for bit: no contraction and no
+    fast-math, so no sum is reordered; only element-wise loops may be vectorised."""
+    import ctypes
+    import subprocess
+
+    from fmu_src import native
+
+    out = tmp_path / "_kernel_O2.so"
+    flags = [f if f != "-O3" else "-O2" for f in native.CFLAGS]
+    assert flags != list(native.CFLAGS)
+    subprocess.run([os.environ.get("CC") or "cc", *flags, "-o", str(out), str(kernel._SRC), "-lm"],
+                   check=True, capture_output=True)
+
+    def controls(lib):
+        monkeypatch.setattr(kernel, "_lib", lib)
+        monkeypatch.setattr(kernel, "_tried", True)
+        ctrl = Controller(default_config())
+        assert ctrl.fast is not None
+        state = ctrl.initial_state()
+        return [ctrl.step(state, float(y)) for y in REFERENCE["b_y"][:1500]]
+    assert controls(kernel._bind(ctypes.CDLL(str(out)))) == controls(lib)
