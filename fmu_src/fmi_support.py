@@ -243,6 +243,7 @@ class ProjectSlave(Fmi2Slave):
         self.default_experiment = DefaultExperiment(start_time=start, stop_time=stop, step_size=step)
         self._info: dict[str, _VarInfo] = {}
         self._real_access: tuple[dict, dict] | None = None  # see _real_accessors
+        self._int_access: dict | None = None                 # see _int_accessors
         self._initialized = False
         self._failure: str | None = None
         self._terminated = False  # after fmi2Terminate only get, state, reset and free are allowed
@@ -315,6 +316,7 @@ class ProjectSlave(Fmi2Slave):
     def register_variable(self, var, nested: bool = True):
         super().register_variable(var, nested=nested)
         self._real_access = None  # rebuilt by the next get_real / set_real
+        self._int_access = None   # rebuilt by the next get_integer
 
     def _real_accessors(self) -> tuple[dict, dict]:
         """``({vr: getter}, {vr: setter})`` of the Real variables, for the get/set fast path."""
@@ -323,6 +325,12 @@ class ProjectSlave(Fmi2Slave):
                   {vr: var.setter for vr, var in reals if var.setter is not None})
         self._real_access = access
         return access
+
+    def _int_accessors(self) -> dict:
+        """``{vr: getter}`` of the Integer variables, for the get_integer fast path."""
+        self._int_access = {vr: var.getter for vr, var in self.vars.items()
+                            if isinstance(var, Integer)}
+        return self._int_access
 
     def _read_only(self, name):
         def refuse(value):
@@ -449,7 +457,13 @@ class ProjectSlave(Fmi2Slave):
             return self._guard("fmi2GetReal", super().get_real, vrs)
 
     def get_integer(self, vrs):
-        return self._guard("fmi2GetInteger", super().get_integer, vrs)
+        # Fast path as in get_real, with the Integer getters (e.g. the controller's phase, read
+        # every step by a recording master)
+        try:
+            getters = (self._int_access or self._int_accessors())
+            return [int(getters[vr]()) for vr in vrs]
+        except Exception:
+            return self._guard("fmi2GetInteger", super().get_integer, vrs)
 
     def get_boolean(self, vrs):
         return self._guard("fmi2GetBoolean", super().get_boolean, vrs)

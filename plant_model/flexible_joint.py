@@ -195,9 +195,9 @@ def step(x, u: float, h: float, p: FlexibleJointParams, substeps: int = 20) -> n
         raise ValueError(f"plant state {x!r} or input u={u!r} is not finite")
     if _last_coefficients[0] is not p:
         _last_coefficients[:] = [p, _Coefficients(*_coefficients(p))]
-    state = _State(*values)
+    state = _State.from_buffer_copy(np.ascontiguousarray(x))
     lib.nfbc_flexible_joint_step(_last_coefficients[1], state, float(u), float(h), substeps)
-    return np.array(state[:])
+    return np.frombuffer(state)      # the new state, in the buffer the step wrote
 
 
 def step_python(x, u: float, h: float, p: FlexibleJointParams,

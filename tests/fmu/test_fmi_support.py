@@ -161,3 +161,23 @@ def test_real_get_and_set_fast_path_keeps_pythonfmu_semantics():
     with pytest.raises(FmuError, match="unknown value reference 999"):
         slave.set_real([gain, 999, 3], [1.25, 0.0, 9.0])
     assert slave.gain == 1.25 and slave.extra == 8.0
+
+
+def test_integer_get_fast_path_keeps_pythonfmu_semantics():
+    from fmu_src.fmi_support import FmuError
+
+    slave = _Tiny(instance_name="t")
+    slave.count = 4
+    slave.integer("count", causality=Fmi2Causality.parameter, description="an Integer")
+    count = 3                                   # after gain, x[1], x[2]
+    assert slave.get_integer([count]) == [4]
+    slave.count = 5
+    assert slave.get_integer([count, count]) == [5, 5]
+    slave.steps = 9                              # registered after the first get: found
+    slave.integer("steps", causality=Fmi2Causality.parameter, description="late")
+    assert slave.get_integer([4, count]) == [9, 5]
+    for call, match in [(lambda: slave.get_integer([999]), "fmi2GetInteger: unknown value reference 999"),
+                        (lambda: slave.get_integer([0]), "is not of type Integer")]:
+        with pytest.raises(FmuError, match=match):
+            call()
+        assert slave.log_queue[-1].status == 3
