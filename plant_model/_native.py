@@ -8,11 +8,15 @@ the plant modules then run their Python reference steps, which give the same bit
 from __future__ import annotations
 
 import ctypes
+import math
 from pathlib import Path
+from typing import Callable
+
+import numpy as np
 
 from fmu_src import native
 
-__all__ = ["SOURCE", "PREBUILT", "library"]
+__all__ = ["SOURCE", "PREBUILT", "library", "CompiledStep"]
 
 SOURCE = Path(__file__).with_name("_plant.c")
 PREBUILT = SOURCE.with_suffix(".so")
@@ -43,3 +47,50 @@ def library() -> ctypes.CDLL | None:
         except AttributeError:  # a stale library without these functions
             _loaded.append(None)
     return _loaded[0]
+
+
+_INT_MAX = 2**31 - 1
+
+
+class CompiledStep:
+    """A plant's step through its compiled twin, with the checks of its Python reference.
+
+    Parameters
+    ----------
+    function : str
+        Name of the C step in ``_plant.c``: ``(coefficients, state in/out, u, h, substeps)``.
+    n_state : int
+        Length of the state.
+    coefficients : callable
+        ``coefficients(p) -> tuple of float``: what the reference computes from the parameters,
+        in the order the C step reads them (cached for the last parameter object).
+    reference : callable
+        ``reference(x, u, h, p, substeps)``, the Python step that gives the same bits; it runs
+        instead when there is no library, and for the arguments only it handles or refuses
+        (a substeps count that is not an int in [1, 2^31 - 1], a state of another shape).
+    """
+
+    def __init__(self, function: str, n_state: int, coefficients: Callable, reference: Callable):
+        self.function, self.n_state = function, n_state
+        self.coefficients, self.reference = coefficients, reference
+        self._state = ctypes.c_double * n_state
+        self._last: tuple = (None, None)   # (parameters, their ctypes coefficients): few changes
+
+    def __call__(self, x, u: float, h: float, p, substeps: int) -> np.ndarray:
+        lib = library()
+        if lib is None or type(substeps) is not int or not 1 <= substeps <= _INT_MAX:
+            return self.reference(x, u, h, p, substeps)
+        # the reference's checks, in its order, with plain floats for the state
+        if not (h > 0.0 and math.isfinite(h)):
+            raise ValueError(f"step size h={h!r}: must be finite and > 0")
+        x = np.asarray(x, dtype=float)
+        if x.shape != (self.n_state,):   # what the reference refuses when it unpacks the state
+            return self.reference(x, u, h, p, substeps)
+        if not (all(map(math.isfinite, x.tolist())) and math.isfinite(u)):
+            raise ValueError(f"plant state {x!r} or input u={u!r} is not finite")
+        if self._last[0] is not p:
+            values = self.coefficients(p)
+            self._last = (p, (ctypes.c_double * len(values))(*values))
+        state = self._state.from_buffer_copy(np.ascontiguousarray(x))
+        getattr(lib, self.function)(self._last[1], state, float(u), float(h), substeps)
+        return np.frombuffer(state)      # the new state, in the buffer the step wrote

@@ -27,7 +27,6 @@ no C compiler): the same arithmetic in the same order, so the same bits (tests/p
 """
 from __future__ import annotations
 
-import ctypes
 import math
 from dataclasses import dataclass, fields, replace
 
@@ -78,11 +77,6 @@ def derivatives(x, u: float, p: DcMotorArmParams) -> np.ndarray:
     return np.array([om, dom, di])
 
 
-_Coefficients = ctypes.c_double * 6
-_State = ctypes.c_double * 3
-_INT_MAX = 2**31 - 1
-_last_coefficients: list = [None, None]  # [params, their _Coefficients]: one plant, few changes
-
 
 def _coefficients(p: DcMotorArmParams) -> tuple[float, ...]:
     """``(K, b, m g l, J_t, R, L)``: what :func:`derivatives` computes from ``p``, in its order."""
@@ -106,22 +100,7 @@ def step(x, u: float, h: float, p: DcMotorArmParams, substeps: int = 10) -> np.n
     -------
     ndarray, shape (3,)
     """
-    lib = _native.library()
-    if lib is None or type(substeps) is not int or not 1 <= substeps <= _INT_MAX:
-        return step_python(x, u, h, p, substeps)
-    if not (h > 0.0 and math.isfinite(h)):
-        raise ValueError(f"step size h={h!r}: must be finite and > 0")
-    x = np.asarray(x, dtype=float)
-    if x.shape != (3,):
-        return step_python(x, u, h, p, substeps)
-    values = x.tolist()
-    if not (all(map(math.isfinite, values)) and math.isfinite(u)):
-        raise ValueError(f"plant state {x!r} or input u={u!r} is not finite")
-    if _last_coefficients[0] is not p:
-        _last_coefficients[:] = [p, _Coefficients(*_coefficients(p))]
-    state = _State.from_buffer_copy(np.ascontiguousarray(x))
-    lib.nfbc_dc_motor_arm_step(_last_coefficients[1], state, float(u), float(h), substeps)
-    return np.frombuffer(state)      # the new state, in the buffer the step wrote
+    return _STEP(x, u, h, p, substeps)
 
 
 def step_python(x, u: float, h: float, p: DcMotorArmParams, substeps: int = 10) -> np.ndarray:
@@ -139,6 +118,9 @@ def step_python(x, u: float, h: float, p: DcMotorArmParams, substeps: int = 10) 
         k4 = derivatives(x + dt * k3, u, p)
         x = x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
     return x
+
+
+_STEP = _native.CompiledStep("nfbc_dc_motor_arm_step", 3, _coefficients, step_python)
 
 
 def to_normal_form(x, p: DcMotorArmParams) -> np.ndarray:

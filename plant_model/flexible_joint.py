@@ -33,7 +33,6 @@ The paper, Section 5 and Table 1; g = 9.81 m/s^2.
 """
 from __future__ import annotations
 
-import ctypes
 import math
 from dataclasses import dataclass, fields, replace
 
@@ -151,12 +150,6 @@ def _coefficients(p: FlexibleJointParams) -> tuple[float, ...]:
     return k, grav, c2, kr, dr, M, kr2, c4, J
 
 
-_Coefficients = ctypes.c_double * 9
-_State = ctypes.c_double * 4
-_INT_MAX = 2**31 - 1
-_last_coefficients: list = [None, None]  # [params, their _Coefficients]: one plant, few changes
-
-
 def step(x, u: float, h: float, p: FlexibleJointParams, substeps: int = 20) -> np.ndarray:
     """Advance the state over ``h`` seconds with ``u`` held, by ``substeps`` classical RK4 steps.
 
@@ -179,25 +172,7 @@ def step(x, u: float, h: float, p: FlexibleJointParams, substeps: int = 20) -> n
     ValueError
         ``h`` not finite and > 0, ``substeps`` < 1, or a non-finite state or input.
     """
-    lib = _native.library()
-    if lib is None or type(substeps) is not int or substeps > _INT_MAX:
-        return step_python(x, u, h, p, substeps)
-    # the checks of _checked(), in its order, with plain floats for the state
-    if not (h > 0.0 and math.isfinite(h)):
-        raise ValueError(f"step size h={h!r}: must be finite and > 0")
-    if substeps < 1:
-        raise ValueError(f"substeps={substeps!r}: must be >= 1")
-    x = np.asarray(x, dtype=float)
-    if x.shape != (4,):  # what the reference refuses when it unpacks the state
-        return step_python(x, u, h, p, substeps)
-    values = x.tolist()
-    if not (all(map(math.isfinite, values)) and math.isfinite(u)):
-        raise ValueError(f"plant state {x!r} or input u={u!r} is not finite")
-    if _last_coefficients[0] is not p:
-        _last_coefficients[:] = [p, _Coefficients(*_coefficients(p))]
-    state = _State.from_buffer_copy(np.ascontiguousarray(x))
-    lib.nfbc_flexible_joint_step(_last_coefficients[1], state, float(u), float(h), substeps)
-    return np.frombuffer(state)      # the new state, in the buffer the step wrote
+    return _STEP(x, u, h, p, substeps)
 
 
 def step_python(x, u: float, h: float, p: FlexibleJointParams,
@@ -228,6 +203,9 @@ def step_python(x, u: float, h: float, p: FlexibleJointParams,
         x3 = x3 + sixth * (a3 + 2.0 * b3 + 2.0 * c3 + d3)
         x4 = x4 + sixth * (a4 + 2.0 * b4 + 2.0 * c4_ + d4)
     return np.array([x1, x2, x3, x4])
+
+
+_STEP = _native.CompiledStep("nfbc_flexible_joint_step", 4, _coefficients, step_python)
 
 
 def true_functions(x, p: FlexibleJointParams) -> dict[str, float]:
