@@ -63,30 +63,15 @@ def scenario_config(key: str):
     return default_config()
 
 
-def _fj_rhs(x, u, p: fj.FlexibleJointParams):
-    """:func:`plant_model.flexible_joint.derivatives` for x of shape (4, N)."""
-    x1, x2, x3, x4 = x
-    k, d, r = p.k, p.d, p.r
-    dx2 = (-k * x1 - (p.m_l * p.a + p.m_p * p.b) * p.g * np.sin(x1) - (p.c_l + d) * x2
-           + (k / r) * x3 + (d / r) * x4) / p.M
-    dx4 = ((k / r) * x1 + (d / r) * x2 - (k / r**2) * x3 - (p.c_m + d / r**2) * x4 + u) / p.J_eq
-    return np.array([x2, dx2, x4, dx4])
-
-
-def _dc_rhs(x, u, p: dc.DcMotorArmParams):
-    """:func:`plant_model.dc_motor_arm.derivatives` for x of shape (3, N)."""
-    th, om, i = x
-    dom = (p.K * i - p.b * om - p.m * p.g * p.l * np.sin(th)) / p.J_t
-    di = (u - p.R * i - p.K * om) / p.L
-    return np.array([om, dom, di])
-
-
-_RHS = {"flexible_joint": _fj_rhs, "dc_motor_arm": _dc_rhs}
+_PLANTS = {"flexible_joint": fj, "dc_motor_arm": dc}
 
 
 def batch_plant_step(plant: str, x, u, h: float, p, substeps: int):
     """Classical RK4 over ``h`` with ``u`` held, for a batch of states ``x`` of shape (n_x, N)."""
-    f = _RHS[plant]
+    derivatives = _PLANTS[plant].derivatives
+
+    def f(x, u, p):
+        return derivatives(x, u, p, sin=np.sin)
     dt = h / substeps
     for _ in range(substeps):
         k1 = f(x, u, p)

@@ -69,10 +69,11 @@ class DcMotorArmParams:
         return self.J + self.m * self.l**2
 
 
-def derivatives(x, u: float, p: DcMotorArmParams) -> np.ndarray:
-    """Right-hand side, shape (3,)."""
+def derivatives(x, u: float, p: DcMotorArmParams, sin=math.sin) -> np.ndarray:
+    """Right-hand side, shape (3,); for a batch of states (``x`` of shape (3, N)) with
+    ``sin=np.sin``."""
     th, om, i = x
-    dom = (p.K * i - p.b * om - p.m * p.g * p.l * math.sin(th)) / p.J_t
+    dom = (p.K * i - p.b * om - p.m * p.g * p.l * sin(th)) / p.J_t
     di = (u - p.R * i - p.K * om) / p.L
     return np.array([om, dom, di])
 

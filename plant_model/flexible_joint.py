@@ -108,22 +108,24 @@ class FlexibleJointParams:
         return self.J_m + self.J_s / self.r**2
 
 
-def derivatives(x, u: float, p: FlexibleJointParams) -> np.ndarray:
+def derivatives(x, u: float, p: FlexibleJointParams, sin=math.sin) -> np.ndarray:
     """Right-hand side of the Section 5 equations.
 
     Parameters
     ----------
-    x : array_like, shape (4,)  [rad, rad/s, rad, rad/s]
-    u : float  [N.m]
+    x : array_like, shape (4,) or (4, N)  [rad, rad/s, rad, rad/s]
+    u : float or ndarray (N,)  [N.m]
     p : FlexibleJointParams
+    sin : callable
+        ``math.sin`` for one state; ``np.sin`` for a batch of states (columns of ``x``).
 
     Returns
     -------
-    ndarray, shape (4,)
+    ndarray, shape (4,) or (4, N)
     """
     x1, x2, x3, x4 = x
     k, d, r = p.k, p.d, p.r
-    dx2 = (-k * x1 - (p.m_l * p.a + p.m_p * p.b) * p.g * math.sin(x1) - (p.c_l + d) * x2
+    dx2 = (-k * x1 - (p.m_l * p.a + p.m_p * p.b) * p.g * sin(x1) - (p.c_l + d) * x2
            + (k / r) * x3 + (d / r) * x4) / p.M
     dx4 = ((k / r) * x1 + (d / r) * x2 - (k / r**2) * x3 - (p.c_m + d / r**2) * x4 + u) / p.J_eq
     return np.array([x2, dx2, x4, dx4])
