@@ -283,13 +283,8 @@ def _run(plan: Plan, recorder: Any, progress: Progress | None) -> RunOutcome:
             outcome.steps_completed = k + 1
             if progress is not None:
                 progress(k + 1, n)
-    except RunFailure as exc:
-        outcome.status = "error"
-        outcome.message = str(exc)
-        outcome.failed_instance = exc.instance
-    except KeyboardInterrupt:
-        outcome.status = "interrupted"
-        outcome.message = f"interrupted after {outcome.steps_completed} of {n} steps"
+    except (RunFailure, KeyboardInterrupt) as exc:
+        outcome.end(exc, n)
     finally:
         del ex
         keep.clear()

@@ -88,6 +88,16 @@ class RunOutcome:
     steps_completed: int = 0
     messages: list[tuple[str, int, str, str]] = field(default_factory=list)
 
+    def end(self, exc: "RunFailure | KeyboardInterrupt", n_steps: int) -> None:
+        """Record how an engine's stepping ended early: a failure or an interruption."""
+        if isinstance(exc, KeyboardInterrupt):
+            self.status = "interrupted"
+            self.message = f"interrupted after {self.steps_completed} of {n_steps} steps"
+        else:
+            self.status = "error"
+            self.message = str(exc)
+            self.failed_instance = exc.instance
+
 
 def _one_line(s: str) -> str:
     return " ".join(str(s).split())
@@ -768,13 +778,8 @@ def run_fmpy(plan: Plan, recorder: Any, progress: Progress | None = None) -> Run
             outcome.steps_completed = k + 1
             if progress is not None:
                 progress(k + 1, n)
-    except RunFailure as exc:
-        outcome.status = "error"
-        outcome.message = str(exc)
-        outcome.failed_instance = exc.instance
-    except KeyboardInterrupt:
-        outcome.status = "interrupted"
-        outcome.message = f"interrupted after {outcome.steps_completed} of {n} steps"
+    except (RunFailure, KeyboardInterrupt) as exc:
+        outcome.end(exc, n)
     finally:
         for inst in fmus.values():
             inst.close()
