@@ -230,6 +230,7 @@ class Controller:
                                           self.observer.jac_inv)
         self._change_detection_setup()
         self.fast = FastStep(self, self.kernel) if FastStep.applies(self) else None
+        self._all_outputs = None               # (names, reader) of outputs(), made on first use
         # diag layout: y_d | z (m) | x_d (m) | f_hat (m) | g_hat (m)
         self._diag_len = 1 + 4 * m
 
@@ -686,8 +687,11 @@ class Controller:
 
     def outputs(self, state: ControllerState) -> dict[str, float]:
         """Named outputs after the last step (FMU output names)."""
-        names = self.output_names()
-        return dict(zip(names, self.output_reader(names)(state)))
+        if self._all_outputs is None:          # built once: simulate() asks every sample
+            names = self.output_names()
+            self._all_outputs = (names, self.output_reader(names))
+        names, read = self._all_outputs
+        return dict(zip(names, read(state)))
 
 
 def _assign(dst: ControllerState, src: ControllerState) -> None:
