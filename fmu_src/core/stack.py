@@ -648,24 +648,15 @@ class Controller:
                 s.diag[off_g + i - 1] = mdl.g_value(x, s.theta[j])
 
     # ---- outputs -------------------------------------------------------------------------------
-    def output_names(self) -> list[str]:
-        """The controller's outputs (FMU output names), in a fixed order."""
-        m = self.m
-        names = ["u", "y_d", "phase", "t"]
-        for i in range(1, m + 1):
-            names += [f"x_hat[{i}]", f"z[{i}]"] + ([f"x_d[{i}]"] if i >= 2 else [])
-        names += [f"{kind}_hat[{i}]" for kind, i in self.config.structure.identified()]
-        names += ["y_i", "sensor_ok"] + (["sigma_hat"] if self.config.extended else []) + ["K_hat"]
-        return names
+    # Each output is read from a base row of the state: u, phase, t, y_i, sensor_ok, K_hat, NaN,
+    # then x_hat (all n), then diag (y_d | z | x_d | f_hat | g_hat, see __init__).
+    _XE, _NAN = 7, 6
 
-    def output_reader(self, names) -> Callable[[ControllerState], list]:
-        """A function of the state giving the outputs ``names`` as a list of floats (NaN for a name
-        this configuration does not have): one gather per read, no per-name Python call."""
-        m, n_comm, T = self.m, self.n_comm, self.config.T
-        # base row: u, phase, t, y_i, sensor_ok, K_hat, NaN, then x_hat (all n), then diag
-        XE, NAN = 7, 6
+    def _output_positions(self) -> dict[str, int]:
+        """``{output name: its position in the base row}``, in the outputs' fixed order."""
+        m, XE = self.m, self._XE
         DG = XE + self.observer.n
-        pos = {"u": 0, "phase": 1, "t": 2, "y_i": 3, "sensor_ok": 4, "K_hat": 5, "y_d": DG}
+        pos = {"u": 0, "y_d": DG, "phase": 1, "t": 2}
         for i in range(1, m + 1):
             pos[f"x_hat[{i}]"] = XE + i - 1
             pos[f"z[{i}]"] = DG + i
@@ -673,9 +664,22 @@ class Controller:
                 pos[f"x_d[{i}]"] = DG + m + i
         for kind, i in self.config.structure.identified():
             pos[f"{kind}_hat[{i}]"] = DG + (1 + 2 * m if kind == "f" else 1 + 3 * m) + i - 1
+        pos["y_i"], pos["sensor_ok"] = 3, 4
         if self.config.extended:
             pos["sigma_hat"] = XE + m
-        gather = [pos.get(name, NAN) for name in names]
+        pos["K_hat"] = 5
+        return pos
+
+    def output_names(self) -> list[str]:
+        """The controller's outputs (FMU output names), in a fixed order."""
+        return list(self._output_positions())
+
+    def output_reader(self, names) -> Callable[[ControllerState], list]:
+        """A function of the state giving the outputs ``names`` as a list of floats (NaN for a name
+        this configuration does not have): one gather per read, no per-name Python call."""
+        n_comm, T = self.n_comm, self.config.T
+        pos = self._output_positions()
+        gather = [pos.get(name, self._NAN) for name in names]
 
         def read(s: ControllerState) -> list:
             base = [s.u, float(s.phase), (s.k - 1 - n_comm) * T, float(s.xi[0]), s.sensor_ok,
