@@ -221,15 +221,27 @@ def cosim_wall(scenario: str, root: Path, engine: str, fmus: dict | None = None)
             "real_time_factor": simulated / wall, "status": outcome.status}
 
 
+def _scenario_copy(scenario: str, root: Path, dest: Path, record: list[str] | None = None) -> Path:
+    """A shipped scenario written to ``dest`` with its FMU paths on the FMUs built into
+    ``root/dist`` for this benchmark (and, with ``record``, recording only those variables)."""
+    import re
+
+    text = (ROOT / "cosim" / "scenarios" / f"{scenario}.toml").read_text()
+    if record is not None:
+        listed = ", ".join(f'"{name}"' for name in record)
+        text = re.sub(r"\[record\]\nvariables = \[.*?\]\n", f"[record]\nvariables = [{listed}]\n",
+                      text, flags=re.S)
+    dest.write_text(text.replace('path = "dist/', f'path = "{root / "dist"}/'))
+    return dest
+
+
 def cosim_fresh_process(scenario: str, root: Path) -> dict:
     """Wall time of ``nfbc run`` of one scenario in a new interpreter: start-up, imports (numpy,
     scipy, FMPy), FMU loading, the run and its result files, as a user's one-off run costs."""
     import subprocess
 
-    text = (ROOT / "cosim" / "scenarios" / f"{scenario}.toml").read_text()
     with tempfile.TemporaryDirectory() as d:
-        file = Path(d) / f"{scenario}.toml"          # the FMUs built for this benchmark
-        file.write_text(text.replace('path = "dist/', f'path = "{root / "dist"}/'))
+        file = _scenario_copy(scenario, root, Path(d) / f"{scenario}.toml")
         t0 = time.perf_counter()
         proc = subprocess.run([sys.executable, "-m", "cosim.cli", "run", str(file), "--out",
                                str(Path(d) / "run"), "--quiet", "--no-figures"], cwd=ROOT,
@@ -286,13 +298,8 @@ def main(argv=None) -> int:
         print(f"   {res['fmu_passthrough_us']:8.1f} us")
         # 4 and 5: the FMPy co-simulations, interleaved and repeated (the machine's speed drifts;
         # a ratio is taken within each repetition, between runs made back to back)
-        import re
-
-        text = (ROOT / "cosim" / "scenarios" / "paper-100s.toml").read_text()
-        text = re.sub(r"\[record\]\nvariables = \[.*?\]\n",
-                      '[record]\nvariables = ["plant.y", "controller.u"]\n', text, flags=re.S)
-        yu = tmp / "paper-100s-yu.toml"
-        yu.write_text(text.replace('path = "dist/', f'path = "{root / "dist"}/'))
+        yu = _scenario_copy("paper-100s", root, tmp / "paper-100s-yu.toml",
+                            record=["plant.y", "controller.u"])
         cases = {"cosim_fmpy": "paper-100s",
                  "cosim_passthrough": str(_floor_scenario(tmp / "floor.toml", echo, False, root)),
                  "cosim_passthrough_same_traffic": str(_floor_scenario(tmp / "floor_wide.toml", echo,
