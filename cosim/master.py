@@ -688,21 +688,21 @@ def _gauss_seidel_step(fmus: dict[str, FmuInstance], w: _Wiring, order: list[str
     if not w.rec:
         ops.append(lambda t: write_row(t, []))
     read_so_far = 0
-    early = [name for name in order if name in early and name in w.rec and name not in post]
-    for name in early:
+    first = [name for name in order if name in early and name in w.rec and name not in post]
+    for name in first:
         ops.append(record(name))
         fresh.add(name)
     for name in order:
         for src, sb, db in w.into.get(name, ()):
             ops.append(transfer(src, sb, name, db))
-            if name not in early:
+            if name not in first:
                 fresh.discard(name)
         for when in ("pre", "post"):
             if when == "post":
                 ops.append(fmus[name].stepper(h))
                 fresh.discard(name)
             if name in w.rec and (name in post) == (when == "post"):
-                if name not in early:
+                if name not in first:
                     ops.append(record(name))
                     fresh.add(name)
                 read_so_far += 1
