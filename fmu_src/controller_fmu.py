@@ -321,7 +321,7 @@ class NeuroFuzzyController(ProjectSlave):
             except KeyError:
                 pass
             try:
-                getters = (self._real_access or self._real_accessors())[0]
+                getters = (self._access or self._accessors())[0]
                 return [values[slot[vr]] if vr in slot else float(getters[vr]()) for vr in vrs]
             except Exception:
                 pass

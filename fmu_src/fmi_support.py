@@ -242,8 +242,7 @@ class ProjectSlave(Fmi2Slave):
         start, stop, step = self.default_experiment_values
         self.default_experiment = DefaultExperiment(start_time=start, stop_time=stop, step_size=step)
         self._info: dict[str, _VarInfo] = {}
-        self._real_access: tuple[dict, dict] | None = None  # see _real_accessors
-        self._int_access: dict | None = None                 # see _int_accessors
+        self._access: tuple[dict, dict, dict] | None = None  # see _accessors
         self._initialized = False
         self._failure: str | None = None
         self._terminated = False  # after fmi2Terminate only get, state, reset and free are allowed
@@ -315,22 +314,16 @@ class ProjectSlave(Fmi2Slave):
 
     def register_variable(self, var, nested: bool = True):
         super().register_variable(var, nested=nested)
-        self._real_access = None  # rebuilt by the next get_real / set_real
-        self._int_access = None   # rebuilt by the next get_integer
+        self._access = None  # rebuilt by the next get/set fast path
 
-    def _real_accessors(self) -> tuple[dict, dict]:
-        """``({vr: getter}, {vr: setter})`` of the Real variables, for the get/set fast path."""
+    def _accessors(self) -> tuple[dict, dict, dict]:
+        """``({vr: getter}, {vr: setter})`` of the Real variables and ``{vr: getter}`` of the
+        Integer ones, for the get/set fast paths."""
         reals = [(vr, var) for vr, var in self.vars.items() if isinstance(var, Real)]
-        access = ({vr: var.getter for vr, var in reals},
-                  {vr: var.setter for vr, var in reals if var.setter is not None})
-        self._real_access = access
-        return access
-
-    def _int_accessors(self) -> dict:
-        """``{vr: getter}`` of the Integer variables, for the get_integer fast path."""
-        self._int_access = {vr: var.getter for vr, var in self.vars.items()
-                            if isinstance(var, Integer)}
-        return self._int_access
+        self._access = ({vr: var.getter for vr, var in reals},
+                        {vr: var.setter for vr, var in reals if var.setter is not None},
+                        {vr: var.getter for vr, var in self.vars.items() if isinstance(var, Integer)})
+        return self._access
 
     def _read_only(self, name):
         def refuse(value):
@@ -451,7 +444,7 @@ class ProjectSlave(Fmi2Slave):
         # a getter raising) the checked path runs the call again, which gives pythonfmu's result
         # or error and reports it (getters have no side effects).
         try:
-            getters = (self._real_access or self._real_accessors())[0]
+            getters = (self._access or self._accessors())[0]
             return [float(getters[vr]()) for vr in vrs]
         except Exception:
             return self._guard("fmi2GetReal", super().get_real, vrs)
@@ -460,7 +453,7 @@ class ProjectSlave(Fmi2Slave):
         # Fast path as in get_real, with the Integer getters (e.g. the controller's phase, read
         # every step by a recording master)
         try:
-            getters = (self._int_access or self._int_accessors())
+            getters = (self._access or self._accessors())[2]
             return [int(getters[vr]()) for vr in vrs]
         except Exception:
             return self._guard("fmi2GetInteger", super().get_integer, vrs)
@@ -475,7 +468,7 @@ class ProjectSlave(Fmi2Slave):
         # Fast path as in get_real. On a failure the checked path sets the same values again in
         # the same order (setters only assign), so the outcome and the error are pythonfmu's.
         try:
-            setters = (self._real_access or self._real_accessors())[1]
+            setters = (self._access or self._accessors())[1]
             for vr, value in zip(vrs, values):
                 setters[vr](value)
         except Exception:
