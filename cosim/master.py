@@ -164,21 +164,24 @@ def _release_python_state(dll) -> None:
         fn()
 
 
-def release_loaded_libraries(model_identifiers) -> None:
-    """:func:`_release_python_state` for FMU binaries another engine (libcosim) loaded.
+def release_loaded_libraries(model_identifiers=None) -> None:
+    """:func:`_release_python_state` for FMU binaries another engine (libcosim) loaded, or, with
+    ``model_identifiers=None``, for every FMU binary the process has mapped (e.g. at the end of a
+    test session whose tests load FMUs through FMPy directly).
 
     Finds them among the process's mapped files (Linux) by their model identifier.
     """
     import ctypes
 
-    names = {f"{mid}.so" for mid in model_identifiers}
+    names = None if model_identifiers is None else {f"{mid}.so" for mid in model_identifiers}
     try:
         with open("/proc/self/maps", encoding="utf-8") as f:
             paths = {line.split(None, 5)[-1].strip() for line in f if line.rstrip().endswith(".so")}
     except OSError:
         return
     for path in sorted(paths):
-        if Path(path).name in names:
+        if (Path(path).name in names) if names is not None else (
+                Path(path).parent.parent.name == "binaries"):
             try:
                 _release_python_state(ctypes.CDLL(path))
             except OSError:
