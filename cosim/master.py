@@ -391,26 +391,9 @@ class FmuInstance:
                 return buf[:]
             return read
 
-        if grouped:
-            def read_grouped(t):
-                out: list[Any] = []
-                for name, fn, vr, n, buf, _pos in calls:
-                    self._current = []
-                    try:
-                        status = fn(component, vr, n, buf)
-                    except Exception as exc:
-                        raise self._failure(name, None, t, exc) from None
-                    if status > 1:
-                        raise self._failure(name, status, t)
-                    out += buf
-                return out
-            return read_grouped
-
-        size = len(batch.refs)
-
-        def read_mixed(t):
-            out: list[Any] = [None] * size
-            for name, fn, vr, n, buf, pos in calls:
+        def read_grouped(t):
+            out: list[Any] = []
+            for name, fn, vr, n, buf, _pos in calls:
                 self._current = []
                 try:
                     status = fn(component, vr, n, buf)
@@ -418,10 +401,15 @@ class FmuInstance:
                     raise self._failure(name, None, t, exc) from None
                 if status > 1:
                     raise self._failure(name, status, t)
-                for p, v in zip(pos, buf):
-                    out[p] = v
+                out += buf
             return out
-        return read_mixed
+        if grouped:
+            return read_grouped
+
+        # the batch's own order: where each of its variables stands in the grouped values
+        order = batch.grouped_positions
+        back = operator.itemgetter(*sorted(range(len(order)), key=order.__getitem__))
+        return lambda t: list(back(read_grouped(t)))
 
     def writer(self, batch: _Batch) -> Callable[[list[Any], float | None], None]:
         """``(values, t) -> self.set(batch, values, t)``, with its arrays made once (as

@@ -121,3 +121,30 @@ def test_recording_an_input_that_the_step_sets_keeps_the_late_read(project_root)
     plan = bind(sc)
     w = master._wiring(plan)
     assert master._early_readers(plan, w, master._post_step_readers(plan)) == set()
+
+
+def test_prepared_read_of_a_mixed_batch_equals_fmpys(project_root):
+    """A batch of Reals and an Integer in its own order (as a connection of mixed types is read):
+    the prepared call gives FMPy's values and types."""
+    import math
+
+    import cosim.master as master
+
+    plan = bind(load_scenario("paper-100s", root=project_root))
+    batch = master._wiring(plan).rec["controller"]
+    assert {r.type for r in batch.refs} == {"Real", "Integer"}
+    inst = master.FmuInstance("controller", plan.models["controller"], master._LogRouter([]))
+    try:
+        inst.instantiate()
+        inst.slave.setupExperiment(startTime=-10.0)
+        inst.slave.enterInitializationMode()
+        inst.slave.exitInitializationMode()
+        inst.initialized = True
+        for k in range(5):
+            inst.do_step(-10.0 + 0.01 * k, 0.01)
+        got, expected = inst.reader(batch)(0.0), inst.get(batch, 0.0)
+    finally:
+        inst.close()
+    assert [type(v) for v in got] == [type(v) for v in expected]
+    assert all(a == b or (math.isnan(a) and math.isnan(b)) for a, b in zip(got, expected))
+    assert len(got) == len(batch.refs)
