@@ -97,7 +97,11 @@ def test_state_round_trips_and_resets_do_not_accumulate(instantiate):
     steps(inst, 5)
     tracemalloc.start()
     try:
-        for _ in range(3):                           # warm up caches before measuring
+        # warm up caches before measuring: the first cycles of a fresh process allocate for good
+        # (150 B per cycle over the first 60 after 3 warm-up cycles, decaying to 20 B: measured
+        # the same before and after the compiled step), which once took a full-suite run past the
+        # bound below after only 3 warm-up cycles
+        for _ in range(30):
             s = inst.call("getFMUstate")
             inst.call("setFMUstate", inst.call("deSerializeFMUstate",
                                                inst.call("serializeFMUstate", s)))
