@@ -140,9 +140,23 @@ def test_restored_state_continues_exactly():
 @pytest.mark.parametrize("n", [1, 2, 6, 26, 64])
 def test_kernel_eigenvalue_clipping_equals_numpy(n):
     """The kernel's Householder + QL clipping of P gives rls.clip_eigenvalues (LAPACK) to rounding,
-    for spectra over 9 decades straddling both bounds, with repeated eigenvalues."""
+    for spectra over 9 decades straddling both bounds, with repeated eigenvalues.
+
+    The bound: both eigensolvers are backward stable, each computes the eigenpairs of S + E with
+    ||E||_F <= c n eps ||S||_2 (Householder tridiagonalisation and QL/divide-and-conquer, c ~ 3:
+    Wilkinson; Higham, Accuracy and Stability, 2nd ed., ch. 19); clipping the eigenvalues is
+    1-Lipschitz in the Frobenius norm (as any 1-Lipschitz function of a symmetric matrix), so the
+    clipped results differ by at most 2 c n eps ||S||_2, plus the rounding of the rank-k update
+    S + V_o diag(shift) V_o' (sums of at most n terms, each of size <= ||S||_2: n eps ||S||_2 each
+    side). 8 n eps ||P||_2 in all (measured: at most 2.8 n eps ||P||_2, at n = 2). The
+    error scales with the norm of the input P (up to e^13 here), not with the clipped result's
+    entries (<= p_max): which BLAS kernel runs (OPENBLAS_CORETYPE) moves it within that bound.
+    Invariants of the result are checked too: symmetric, spectrum within the bounds, and unchanged
+    where P's eigenvalues already were within them."""
     from fmu_src.core.rls import clip_eigenvalues
 
+    eps = np.finfo(float).eps
+    p_min, p_max = 0.01, 1e4
     rng = np.random.default_rng(n)
     for trial in range(50):
         w = np.exp(rng.uniform(-8.0, 13.0, n))
@@ -150,11 +164,18 @@ def test_kernel_eigenvalue_clipping_equals_numpy(n):
             w[: n // 2] = w[0]
         Q, _ = np.linalg.qr(rng.normal(size=(n, n)))
         P = (Q * w) @ Q.T
-        expected = clip_eigenvalues(P, 0.01, 1e4)
+        bound = 8 * n * eps * np.linalg.norm(P, 2)
+        expected = clip_eigenvalues(P, p_min, p_max)
         got = P.copy()
-        assert lib.nfbc_clip_eigenvalues(got.ctypes.data, n, 0.01, 1e4) == 0
-        np.testing.assert_allclose(got, expected, rtol=0, atol=1e-13 * np.abs(expected).max())
+        assert lib.nfbc_clip_eigenvalues(got.ctypes.data, n, p_min, p_max) == 0
+        np.testing.assert_allclose(got, expected, rtol=0, atol=bound)
         np.testing.assert_array_equal(got, got.T)
+        # invariants: the spectrum clipped (eigenvalues are perturbed by at most the bound, Weyl)
+        w_got = np.linalg.eigvalsh(got)
+        assert w_got[0] >= p_min - bound and w_got[-1] <= p_max + bound
+        inside = (w >= p_min) & (w <= p_max)
+        Qi = Q[:, inside]                    # directions whose eigenvalues were within the bounds
+        np.testing.assert_allclose(Qi.T @ got @ Qi, np.diag(w[inside]), rtol=0, atol=2 * bound)
 
 
 def test_networks_beyond_the_kernel_buffers_are_left_to_numpy():
