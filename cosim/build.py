@@ -33,6 +33,8 @@ A controller FMU for one configuration file: :func:`build_config_controller` (``
 from __future__ import annotations
 
 import argparse
+import functools
+import os
 import shutil
 import sys
 import tempfile
@@ -204,7 +206,8 @@ def _requirements(spec: FmuSpec) -> str:
 
 
 def _stage(spec: FmuSpec, staging: Path) -> tuple[Path, list[Path]]:
-    ignore = shutil.ignore_patterns("__pycache__", "*.pyc")
+    # fmi2_python.c is the FMU's binary (compiled into binaries/linux64/), not a resource
+    ignore = shutil.ignore_patterns("__pycache__", "*.pyc", "fmi2_python.c")
     tops: set[Path] = set()
     for source in spec.sources:
         src = REPO / source
@@ -248,6 +251,29 @@ def _stage(spec: FmuSpec, staging: Path) -> tuple[Path, list[Path]]:
     return entry, sorted(tops) + [requirements]
 
 
+def _install_binary(fmu: Path, model: str, staging: Path) -> None:
+    """Replace pythonfmu's linux64 binary by the project's (cosim/fmi_binary.py), recording this
+    interpreter in resources/python.cfg. Without a compiler or Python.h the FMU keeps pythonfmu's
+    binary (Python hosts only), with a note; ``NFBC_FMI_BINARY=pythonfmu`` keeps it on purpose."""
+    from .fmi_binary import BinaryError, compile_binary, install
+
+    if os.environ.get("NFBC_FMI_BINARY", "") == "pythonfmu":
+        return
+    try:
+        interp = _build_interpreter()
+        install(fmu, model, compile_binary(staging / "_fmi2_binary.so", interp), interp)
+    except BinaryError as exc:
+        print(f"build: {model} keeps pythonfmu's linux64 binary ({exc}); it then runs in Python "
+              "hosts only (docs/fmu-hosting.md)")
+
+
+@functools.lru_cache(maxsize=1)
+def _build_interpreter():
+    from .fmi_binary import probe
+
+    return probe(sys.executable, ())
+
+
 def available(name: str) -> bool:
     """Whether the repository holds the sources of FMU ``name``."""
     spec = FMU_SPECS[name]
@@ -271,6 +297,7 @@ def build_fmu(name: str, out_dir: str | Path = "dist", spec: FmuSpec | None = No
             fmu = FmuBuilder.build_FMU(entry, dest=out_dir / f"{spec.model}.fmu",
                                        project_files=project_files,
                                        canGetAndSetFMUstate=True, canSerializeFMUstate=True)
+            _install_binary(Path(fmu), spec.model, staging)
         finally:
             # The builder imports the entry module from the staging directory and leaves it in
             # sys.modules and sys.path; a later load of the built FMU in this process must import

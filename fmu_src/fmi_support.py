@@ -239,6 +239,9 @@ class ProjectSlave(Fmi2Slave):
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
+        # The project's FMI binary (fmu_src/fmi2_python.c, linux64) passes fmi_binary="nfbc";
+        # pythonfmu 0.7.0's binary (win64, or a build with NFBC_FMI_BINARY=pythonfmu) does not.
+        self._pythonfmu_binary = kwargs.get("fmi_binary") != "nfbc"
         start, stop, step = self.default_experiment_values
         self.default_experiment = DefaultExperiment(start_time=start, stop_time=stop, step_size=step)
         self._info: dict[str, _VarInfo] = {}
@@ -374,7 +377,8 @@ class ProjectSlave(Fmi2Slave):
     def _fatal(self, what: str, exc: BaseException) -> FmuError:
         message = f"{what}: {exc}" if str(exc) else f"{what}: {type(exc).__name__}"
         self.log(message, Fmi2Status.error)
-        _absorb_double_release(self)
+        if self._pythonfmu_binary:
+            _absorb_double_release(self)
         return FmuError(message)
 
     def _out_of_order(self, call: str) -> None:
