@@ -1,5 +1,5 @@
 """``nfbc``: build the FMUs, list and run co-simulation scenarios and studies, compare controllers
-on a scenario, validate FMUs.
+on a scenario, validate FMUs, point built FMUs at another Python (``nfbc fmu-python``).
 
 Exit status: 0 success; 1 the run failed (an FMU returned discard/error/fatal) or an FMU has
 validation problems; 2 broken input (unknown scenario, malformed TOML, unknown variable, missing
@@ -82,6 +82,45 @@ def _build_for_config(args: argparse.Namespace, root: Path) -> int:
         _err(f"build failed: {exc}")
         return EXIT_FAILED
     print(f"controller for {path.name}: {built}")
+    return EXIT_OK
+
+
+def cmd_fmu_python(args: argparse.Namespace) -> int:
+    """``nfbc fmu-python``: show or change the Python an FMU's binary starts in a C host."""
+    from .fmi_binary import CONFIG_NAME, BinaryError, repoint, write_config
+
+    python = args.python or sys.executable
+    if args.write is not None:
+        if args.fmus:
+            raise UsageError("--write FILE writes a configuration file; do not name FMUs with it")
+        try:
+            print(f"wrote {write_config(args.write, python)} (use it with "
+                  f"NFBC_FMU_PYTHON={Path(args.write).resolve()})")
+        except BinaryError as exc:
+            raise UsageError(str(exc)) from None
+        return EXIT_OK
+    if not args.fmus:
+        raise UsageError("name the FMU(s) to re-point, or --write FILE")
+    for fmu in map(Path, args.fmus):
+        if not fmu.is_file():
+            raise UsageError(f"{fmu}: no such file")
+        if args.show:
+            import zipfile
+
+            with zipfile.ZipFile(fmu) as z:
+                cfgs = [n for n in z.namelist() if n.endswith(f"resources/{CONFIG_NAME}")]
+                if not cfgs:
+                    raise UsageError(f"{fmu}: no resources/{CONFIG_NAME} (not built by nfbc)")
+                for name in cfgs:
+                    print(f"{fmu}: {name}")
+                    print("".join(f"  {line}\n" for line in z.read(name).decode().splitlines()
+                                  if line and not line.startswith("#")), end="")
+            continue
+        try:
+            for line in repoint(fmu, python, allow_missing=args.allow_missing):
+                print(line)
+        except BinaryError as exc:
+            raise UsageError(f"{fmu}: {exc}") from None
     return EXIT_OK
 
 
@@ -363,6 +402,19 @@ def build_parser() -> argparse.ArgumentParser:
                    help="model identifier of the --config FMU (default: from the "
                         "configuration's name, e.g. DcMotorArmController)")
     b.set_defaults(execute=cmd_build)
+
+    fp = sub.add_parser("fmu-python", help="point built FMUs at another Python for C/C++ hosts "
+                                           "(rewrites resources/python.cfg)")
+    fp.add_argument("fmus", nargs="*", metavar="FMU")
+    fp.add_argument("--python", default=None, metavar="PATH",
+                    help="the interpreter (default: the one running nfbc); it needs a shared "
+                         "libpython and the FMU's requirements (numpy, scipy)")
+    fp.add_argument("--show", action="store_true", help="print the FMUs' current settings")
+    fp.add_argument("--write", default=None, metavar="FILE",
+                    help="write a configuration file for NFBC_FMU_PYTHON instead")
+    fp.add_argument("--allow-missing", action="store_true",
+                    help="re-point even if the interpreter lacks a required package")
+    fp.set_defaults(execute=cmd_fmu_python)
 
     ls = sub.add_parser("list", help="list the scenarios in cosim/scenarios/")
     ls.set_defaults(execute=cmd_list)

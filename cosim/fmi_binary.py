@@ -32,6 +32,7 @@ import shlex
 import subprocess
 import sys
 import tempfile
+import time
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
@@ -189,12 +190,15 @@ def _rewrite_zip(path: Path, replace: dict[str, bytes]) -> None:
     os.close(fd)
     try:
         with zipfile.ZipFile(path) as zin, zipfile.ZipFile(tmp, "w") as zout:
+            items = {item.filename: item for item in zin.infolist()}
             for item in zin.infolist():
                 if item.filename not in replace:
                     zout.writestr(item, zin.read(item.filename))
-            for name, data in replace.items():
-                info = zipfile.ZipInfo(name, date_time=(2024, 1, 1, 0, 0, 0))
-                info.compress_type = zipfile.ZIP_DEFLATED
+            for name, data in replace.items():   # as the member replaced was stored, if any
+                old = items.get(name)
+                info = zipfile.ZipInfo(name, date_time=old.date_time if old else
+                                       time.localtime()[:6])
+                info.compress_type = old.compress_type if old else zipfile.ZIP_STORED
                 info.external_attr = (0o755 if name.endswith(".so") else 0o644) << 16
                 zout.writestr(info, data)
         os.replace(tmp, path)

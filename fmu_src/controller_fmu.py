@@ -16,8 +16,9 @@ Variables
 inputs      y [rad], y_ref [rad]
 outputs     u [N.m], y_d, x_hat[1..4], x_d[2..4], z[1..4], identified values f_hat[.], g_hat[.],
             sigma_hat, K_hat, y_i, phase (0 commissioning, 1 tracking), t [s];
-            the union over the shipped configurations; a quantity the chosen one does not have
-            reads NaN. An FMU built for one configuration (``nfbc build --config FILE.toml``,
+            the union over the shipped configurations; f_hat/g_hat of a function the chosen one
+            knows (not identified) read its known value, a quantity it does not have reads 0;
+            before initialization every output reads the base configuration's initial state. An FMU built for one configuration (``nfbc build --config FILE.toml``,
             cosim.build.build_config_controller) carries it as ``fmu_src/configs/builtin/FILE.toml``:
             its default ``config`` is that file and its variables are sized by it alone
             (x_hat[1..m], z[1..m], x_d[2..m], f_hat/g_hat of its identified functions, its
@@ -39,7 +40,6 @@ x_hat[1], z[1], and the derivatives of y when its state names are y, y', y'', ..
 from __future__ import annotations
 
 import functools
-import math
 from pathlib import Path
 
 from pythonfmu.enums import Fmi2Causality, Fmi2Variability
@@ -172,6 +172,14 @@ def _outputs_of_all_configs() -> tuple[str, ...]:
     return tuple(names)
 
 
+@functools.lru_cache(maxsize=16)
+def _initial_outputs(name: str, names: tuple[str, ...]) -> tuple[float, ...]:
+    """The outputs ``names`` of configuration ``name``'s initial state (read before
+    initialization)."""
+    ctrl = Controller(_cached_config(name))
+    return tuple(ctrl.output_reader(names)(ctrl.initial_state()))
+
+
 class NeuroFuzzyController(ProjectSlave):
     """The controller stack as an FMI 2.0 co-simulation slave (see the module docstring)."""
 
@@ -284,12 +292,15 @@ class NeuroFuzzyController(ProjectSlave):
                   description=text, getter=lambda: self._output(name), initial_depends=[])
 
     def _output(self, name: str) -> float:
-        """An output's value, read from the controller state; before initialization u is 0 (so
-        that a host reading it early gets a usable torque), the others NaN, as are outputs the
-        configuration does not have."""
+        """An output's value, read from the controller state (Controller.output_reader: known
+        functions give their values, quantities the configuration does not have 0.0). Before
+        initialization: the values of the base configuration's initial state (u = 0)."""
         values = self._outputs_now()
         if values is None:
-            return 0.0 if name == "u" else math.nan
+            try:
+                values = _initial_outputs(self.base, tuple(self._out_names))
+            except Exception:  # noqa: BLE001 - an invalid config is reported at initialization
+                return 0.0
         return values[self._out_index[name]]
 
     def _outputs_now(self) -> list | None:

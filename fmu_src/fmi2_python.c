@@ -1208,10 +1208,15 @@ static int create_slave(Instance *c, int visible, Text *err)
         Py_ssize_t n = 0;
         const char *exe_s = exe ? py.PyUnicode_AsUTF8AndSize(exe, &n) : NULL;
         py.PyErr_Clear();
-        text_add(err, "%s cannot import %s (required by %s/requirements.txt). Install %s there "
-                 "(`%s -m pip install -r %s/requirements.txt`), or %s", runtime.origin,
-                 text_str(&missing), c->resources, strchr(text_str(&missing), ',') ? "them" : "it",
-                 exe_s && *exe_s ? exe_s : "python", c->resources, FIX_HINT);
+        Text names = {0};             /* "numpy, scipy" -> "numpy scipy" */
+        for (const char *q = text_str(&missing); *q; q++)
+            if (*q != ',')
+                text_add(&names, "%c", *q);
+        text_add(err, "%s cannot import %s (resources/requirements.txt). Install %s there "
+                 "(`%s -m pip install %s`), or %s", runtime.origin, text_str(&missing),
+                 strchr(text_str(&missing), ',') ? "them" : "it",
+                 exe_s && *exe_s ? exe_s : "python", text_str(&names), FIX_HINT);
+        text_free(&names);
         decref(exe);
         text_free(&missing);
         return 0;

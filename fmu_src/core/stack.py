@@ -648,9 +648,10 @@ class Controller:
                 s.diag[off_g + i - 1] = mdl.g_value(x, s.theta[j])
 
     # ---- outputs -------------------------------------------------------------------------------
-    # Each output is read from a base row of the state: u, phase, t, y_i, sensor_ok, K_hat, NaN,
-    # then x_hat (all n), then diag (y_d | z | x_d | f_hat | g_hat, see __init__).
-    _XE, _NAN = 7, 6
+    # Each output is read from a base row of the state: u, phase, t, y_i, sensor_ok, K_hat,
+    # then x_hat (all n), then diag (y_d | z | x_d | f_hat | g_hat, see __init__), then the
+    # constants of output_reader.
+    _XE = 6
 
     def _output_positions(self) -> dict[str, int]:
         """``{output name: its position in the base row}``, in the outputs' fixed order."""
@@ -674,18 +675,36 @@ class Controller:
         """The controller's outputs (FMU output names), in a fixed order."""
         return list(self._output_positions())
 
+    def known_outputs(self) -> dict[str, float]:
+        """``{"f_hat[i]": value, "g_hat[i]": value}`` of the functions this configuration knows
+        (not identified): their constant values."""
+        s, known = self.config.structure, {}
+        for i in range(1, self.m + 1):
+            for kind, fn in (("f", s.f[i - 1]), ("g", s.g[i - 1])):
+                value = getattr(fn, "value", None)
+                if value is not None:
+                    known[f"{kind}_hat[{i}]"] = float(value)
+        return known
+
     def output_reader(self, names) -> Callable[[ControllerState], list]:
-        """A function of the state giving the outputs ``names`` as a list of floats (NaN for a name
-        this configuration does not have): one gather per read, no per-name Python call."""
+        """A function of the state giving the outputs ``names`` as a list of floats: one gather per
+        read, no per-name Python call. A name of a function this configuration knows gives its
+        known value (:meth:`known_outputs`); a name it does not have at all (another
+        configuration's) gives 0.0."""
         n_comm, T = self.n_comm, self.config.T
         pos = self._output_positions()
-        gather = [pos.get(name, self._NAN) for name in names]
+        known = self.known_outputs()
+        constants = sorted({known.get(name, 0.0) for name in names if name not in pos})
+        first = self._XE + self.observer.n + self._diag_len   # constants follow the diag
+        gather = [pos[name] if name in pos else first + constants.index(known.get(name, 0.0))
+                  for name in names]
 
         def read(s: ControllerState) -> list:
             base = [s.u, float(s.phase), (s.k - 1 - n_comm) * T, float(s.xi[0]), s.sensor_ok,
-                    sum(map(abs, s.K.ravel().tolist())), math.nan]
+                    sum(map(abs, s.K.ravel().tolist()))]
             base += s.xe.tolist()
             base += s.diag.tolist()
+            base += constants
             return [base[i] for i in gather]
         return read
 

@@ -15,7 +15,7 @@ from fmu_src.core.stack import Controller
 from plant_model import flexible_joint as fj
 
 T = 0.01
-FMI2_DISCARD, FMI2_ERROR, FMI2_FATAL = 2, 3, 4
+FMI2_DISCARD, FMI2_ERROR = 2, 3
 QUICK = {"commissioning_time": 0.0, "settle_time": 0.0}  # track from the first sample
 SHORT = {"commissioning_time": 2.0, "settle_time": 0.5}  # a short commissioning phase first
 PLANT = fj.FlexibleJointParams()
@@ -196,8 +196,29 @@ def test_paper_configuration_can_be_chosen(instantiate):
     else:
         inst.fmu.doStep(0.0, T)
         assert inst.get("u") == expected
-    assert math.isnan(inst.get("sigma_hat")[0])  # the paper's observer has no extended state
-    assert not math.isnan(inst.get("f_hat[2]")[0])
+    assert inst.get("sigma_hat") == [0.0]   # the paper's observer has no extended state
+    assert math.isfinite(inst.get("f_hat[2]")[0])                       # identified
+    assert inst.get("f_hat[3]", "g_hat[3]") == [0.0, 1.0]               # known: x3' = x4
+
+
+def test_every_output_is_finite_and_known_functions_give_their_values(instantiate, unzipped):
+    """The default configuration identifies f_4, g_4 only; f_2, g_2, f_3, g_3 (outputs because
+    other configurations identify them) are known: x2' = x3, x3' = x4."""
+    inst = instantiate("controller")
+    outputs = [v.name for v in unzipped["controller"][1].modelVariables
+               if v.causality == "output" and v.type == "Real"]
+    inst.fmu.setupExperiment(startTime=-10.0)
+    inst.fmu.enterInitializationMode()
+    assert all(math.isfinite(v) for v in inst.get(*outputs))      # initialization mode
+    inst.fmu.exitInitializationMode()
+    x = np.full(4, 0.01)
+    for k in range(1100):                                          # commissioning, then tracking
+        inst.set(y=x[0])
+        inst.fmu.doStep(-10.0 + k * T, T)
+        values = inst.get(*outputs)
+        assert all(math.isfinite(v) for v in values), dict(zip(outputs, values))
+        x = fj.step(x, inst.get("u")[0], T, fj.FlexibleJointParams(), 20)
+    assert inst.get("f_hat[2]", "g_hat[2]", "f_hat[3]", "g_hat[3]") == [0.0, 1.0, 0.0, 1.0]
 
 
 def test_a_bundled_toml_configuration_can_be_chosen(instantiate):
@@ -220,7 +241,7 @@ def test_a_bundled_toml_configuration_can_be_chosen(instantiate):
         inst.fmu.doStep(k * T, T)
         got.append(inst.get("u")[0])
     np.testing.assert_array_equal(got, expected)
-    assert math.isnan(inst.get("x_hat[4]")[0])  # m = 3: no fourth state
+    assert inst.get("x_hat[4]") == [0.0]  # m = 3: no fourth state
     assert inst.get("f_hat[3]")[0] == ctrl.outputs(state)["f_hat[3]"]
 
 
@@ -339,9 +360,16 @@ def test_invalid_parameter_fails_initialization_with_a_logged_message(instantiat
     inst = instantiate("controller")
     with pytest.raises(FMICallException) as info:
         init(inst, values)
-    assert info.value.status == FMI2_FATAL  # pythonfmu 0.7.0: every exception is fatal
+    assert info.value.status == FMI2_ERROR
     message = inst.messages(FMI2_ERROR)
     assert "fmi2ExitInitializationMode failed" in message and fragment in message, message
+    with pytest.raises(FMICallException) as info:        # the instance is in the error state ...
+        inst.fmu.doStep(0.0, 0.01)
+    assert info.value.status == FMI2_ERROR and "called in state error" in inst.messages()
+    inst.fmu.reset()                                     # ... until fmi2Reset
+    init(inst, {})
+    inst.set(y=0.01)
+    inst.fmu.doStep(0.0, 0.01)
 
 
 def test_unknown_base_configuration_is_refused(instantiate):

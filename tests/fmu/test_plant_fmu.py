@@ -18,7 +18,7 @@ T = 0.01
 SUBSTEPS = 20  # the FMU's default
 X0 = np.full(4, 0.01)
 STATE = ["x[1]", "x[2]", "x[3]", "x[4]"]
-FMI2_DISCARD, FMI2_ERROR, FMI2_FATAL = 2, 3, 4
+FMI2_DISCARD, FMI2_ERROR = 2, 3
 
 
 def inputs(n, seed=1):
@@ -262,7 +262,7 @@ def test_invalid_parameter_fails_initialization_with_a_logged_message(instantiat
     inst.set(**{name: value})
     with pytest.raises(FMICallException) as info:
         inst.fmu.exitInitializationMode()
-    assert info.value.status == FMI2_FATAL  # pythonfmu 0.7.0 reports every exception as fatal
+    assert info.value.status == FMI2_ERROR   # an exception of the slave: fmi2Error
     message = inst.messages(min_status=FMI2_ERROR)
     assert f"{name}={value!r}" in message and rule in message, message
 
@@ -319,11 +319,10 @@ def test_fixed_parameter_change_after_initialization_is_refused(instantiate):
 
 
 def test_host_survives_misuse(unzipped, run, tmp_path):
-    """Regressions for two pythonfmu 0.7.0 defects, in a separate process so that a crash is a
-    failure rather than the end of the test session: each fmi2Instantiate released a reference to
-    the entry module's namespace it never took (the third instantiation crashed or hung), and after
-    any Python exception the instance was released twice (fmi2FreeInstance after a fatal error
-    crashed). Also: setting an output, a corrupt serialized state."""
+    """In a separate process, so that a crash is a failure rather than the end of the test session:
+    25 instantiations in one process (pythonfmu 0.7.0's binary crashed at the third), freeing after
+    a slave exception (it crashed there too), calls refused in the error state, setting an output,
+    foreign and corrupt serialized states."""
     directory, md = unzipped["plant"]
     script = tmp_path / "misuse.py"
     script.write_text(textwrap.dedent(f"""
@@ -359,13 +358,17 @@ def test_host_survives_misuse(unzipped, run, tmp_path):
             elif kind == 1:
                 f.setReal([vr["k"]], [-1.0])
                 expect_failure(f.exitInitializationMode)
-                f.terminate()
+                expect_failure(f.terminate)          # refused in the error state
             elif kind == 2:
                 f.exitInitializationMode()
                 expect_failure(lambda: f.setReal([vr["y"]], [1.0]))
             else:
                 f.exitInitializationMode()
-                state = f.deSerializeFMUstate(b"not a state")
+                expect_failure(lambda: f.deSerializeFMUstate(b"not a state"))
+                s0 = f.getFMUstate()
+                good = f.serializeFMUstate(s0)
+                f.freeFMUstate(s0)
+                state = f.deSerializeFMUstate(good[:24] + b"not a state")   # header kept
                 expect_failure(lambda: f.setFMUstate(state))
                 f.freeFMUstate(state)
             f.fmi2FreeInstance(f.component)

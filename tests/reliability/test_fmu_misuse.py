@@ -1,7 +1,9 @@
 """Bad input at the FMU boundary: arbitrary floats on the inputs, calls out of order, fixed parameters
 changed after initialisation, unknown value references and wrong types. Every one ends in an FMI
-status (fmi2Discard, or fmi2Fatal where pythonfmu 0.7.0 allows nothing else) with a logged message;
-no Python traceback reaches the host, and the controller's u is never NaN.
+status with a logged message: fmi2Discard for a step the slave refuses (state kept), fmi2Error for a
+call out of order (refused by the FMU binary's state table, nothing changed) and for an exception
+of the slave (the instance is then in the error state); no Python traceback reaches the host, and
+the controller's u is never NaN.
 
 Already covered elsewhere (not repeated): +-Inf on y and NaN bridging (tests/fmu/test_controller_fmu.py),
 a wrong communication step, invalid tunable values mid-run, the plant's misuse in a subprocess
@@ -15,7 +17,7 @@ from fmpy.fmi1 import FMICallException
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from rel_support import FMI2_DISCARD, FMI2_ERROR, FMI2_FATAL, finite, new_instance
+from rel_support import FMI2_DISCARD, FMI2_ERROR, finite, new_instance
 
 T = 0.01
 QUICK = {"commissioning_time": 0.0, "settle_time": 0.0}   # track from the first sample
@@ -89,21 +91,25 @@ def test_any_torque_gives_ok_or_discard_and_a_finite_plant_state(unpacked, us):
 
 
 # ------------------------------------------------------------------------ calls out of order
+def _refused(inst, call, *args, state):
+    """``call`` is refused with fmi2Error and a message naming the instance's state."""
+    with pytest.raises(FMICallException) as info:
+        inst.call(call, *args)
+    assert info.value.status == FMI2_ERROR
+    name = f"fmi2{call[0].upper()}{call[1:]}"
+    assert f"{name} called in state {state}; allowed in: " in inst.messages(), inst.messages()
+
+
 @pytest.mark.parametrize("which", ["controller", "plant"])
-def test_step_before_initialization_and_after_terminate_is_discarded(instantiate, which, capfd):
+def test_step_before_initialization_and_after_terminate_is_refused(instantiate, which, capfd):
     output = "u" if which == "controller" else "y"
     inst = instantiate(which)
-    assert finite(inst.get(output))                    # controller: the initial state's 0
-    with pytest.raises(FMICallException) as info:
-        inst.call("doStep", 0.0, T)                    # instantiated, nothing else
-    assert info.value.status == FMI2_DISCARD
-    assert "before fmi2ExitInitializationMode" in inst.messages()
-    inst.call("setupExperiment", None, 0.0)
+    _refused(inst, "doStep", 0.0, T, state="instantiated")
+    _refused(inst, "getReal", [inst.vr[output]], state="instantiated")   # FMI 2.0: not before
+    inst.call("setupExperiment", None, 0.0)                               # initialization mode
     inst.call("enterInitializationMode")
     assert finite(inst.get(output))                    # what a master's initial sweeps read
-    with pytest.raises(FMICallException) as info:
-        inst.call("doStep", 0.0, T)                    # in initialisation mode
-    assert info.value.status == FMI2_DISCARD
+    _refused(inst, "doStep", 0.0, T, state="initializationMode")
     if which == "controller":
         for name, value in QUICK.items():
             inst.set_value(name, value)
@@ -118,9 +124,7 @@ def test_step_before_initialization_and_after_terminate_is_discarded(instantiate
 
     inst.call("terminate")
     held = inst.get(output)
-    with pytest.raises(FMICallException) as info:
-        inst.call("doStep", T, T)
-    assert info.value.status == FMI2_DISCARD and "after fmi2Terminate" in inst.messages()
+    _refused(inst, "doStep", T, T, state="terminated")
     assert inst.get(output) == held and finite(held)
     inst.call("reset")                                 # a reset instance is new again
     inst.initialize(values=QUICK if which == "controller" else None)
@@ -130,16 +134,19 @@ def test_step_before_initialization_and_after_terminate_is_discarded(instantiate
 
 
 @pytest.mark.parametrize("call", ["enterInitializationMode", "exitInitializationMode"])
-def test_initialization_again_without_reset_is_fatal(instantiate, call, capfd):
-    """Before: a second fmi2ExitInitializationMode silently re-initialised a running controller."""
-    inst = instantiate("controller")
-    inst.initialize(values=QUICK)
-    inst.set(y=0.01)
-    inst.call("doStep", 0.0, T)
-    with pytest.raises(FMICallException) as info:
-        inst.call(call)
-    assert info.value.status == FMI2_FATAL and inst.fatal   # nothing is called afterwards
-    assert f"fmi2{call[0].upper()}{call[1:]}: called after initialization" in inst.messages()
+def test_initialization_again_without_reset_is_refused(instantiate, call, capfd):
+    """Before: a second fmi2ExitInitializationMode silently re-initialised a running controller.
+    Now the call is refused and the run goes on as if it had not been made."""
+    inst, fresh = instantiate("controller"), instantiate("controller", name="fresh")
+    for a in (inst, fresh):
+        a.initialize(values=QUICK)
+        a.set(y=0.01)
+        a.call("doStep", 0.0, T)
+    _refused(inst, call, state="stepComplete")
+    for a in (inst, fresh):
+        a.set(y=0.02)
+        a.call("doStep", T, T)
+    assert inst.get("u") == fresh.get("u")
     assert "Traceback" not in "".join(capfd.readouterr())
 
 
@@ -184,19 +191,30 @@ CASES = {
                              "is not of type Integer"),
     "setReal an output": (lambda i: i.call("setReal", [i.vr["u"]], [1.0]),
                           "variable u cannot be set"),
-    "setFMUstate of foreign bytes": (
-        lambda i: i.call("setFMUstate", i.call("deSerializeFMUstate", b"\x00" * 64)),
+    "deSerializeFMUstate of foreign bytes": (
+        lambda i: i.call("deSerializeFMUstate", b"\x00" * 64),
+        "not a state serialised by this FMU binary"),
+    "setFMUstate of a corrupt payload": (
+        lambda i: i.call("setFMUstate", i.call("deSerializeFMUstate",
+                                               _serialized(i)[:24] + b"\x00" * 64)),
         "not a serialised state"),
 }
 
 
+def _serialized(inst) -> bytes:
+    state = inst.call("getFMUstate")
+    data = inst.call("serializeFMUstate", state)
+    inst.call("freeFMUstate", state)
+    return data
+
+
 @pytest.mark.parametrize("case", sorted(CASES))
-def test_bad_references_and_types_are_fatal_with_a_message(instantiate, case, capfd):
+def test_bad_references_and_types_are_errors_with_a_message(instantiate, case, capfd):
     call, fragment = CASES[case]
     inst = instantiate("controller")
     inst.initialize(values=QUICK)
     with pytest.raises(FMICallException) as info:
         call(inst)
-    assert info.value.status == FMI2_FATAL and inst.fatal
+    assert info.value.status == FMI2_ERROR
     assert fragment in inst.messages(), inst.messages()
     assert "Traceback" not in "".join(capfd.readouterr())

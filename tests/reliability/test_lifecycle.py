@@ -49,10 +49,7 @@ for i in range(1, n + 1):
     out["u"].append(f.getReal([vr["u"]])[0])
     f.terminate()
     f.fmi2FreeInstance(f.component)
-    fin = f.dll.finalizePythonInterpreter      # as cosim.master does before unloading
-    fin.restype = None
-    fin()
-    f.freeLibrary()
+    f.freeLibrary()                            # nothing special before unloading
     if i in (1, 10, 50, 100, n):
         gc.collect()
         out["rss"][i] = rss_mb()

@@ -30,7 +30,7 @@ from fmu_src.core.configs import default_config
 from fmu_src.core.errors import ConfigError, ControllerError
 from fmu_src.core.stack import Controller
 
-from rel_support import FMI2_FATAL, new_instance
+from rel_support import FMI2_ERROR, new_instance
 
 INF, NAN = math.inf, math.nan
 DEFAULT = default_config()
@@ -357,13 +357,13 @@ def test_fmu_refuses_every_invalid_value_at_initialization(unpacked, case):
         inst.set_value(name, value)
         with pytest.raises(FMICallException) as info:
             inst.call("exitInitializationMode")
-        assert info.value.status == FMI2_FATAL and inst.fatal
+        assert info.value.status == FMI2_ERROR
         message = inst.messages()
         assert "fmi2ExitInitializationMode failed" in message, message
         assert named(message, name) or (name == "config" and "config=" in message), \
             (name, value, message)
     finally:
-        inst.free()           # nothing after fmi2Fatal: the instance is left (leaks)
+        inst.free()
 
 
 @settings(max_examples=30, **FMU_SETTINGS)
