@@ -52,6 +52,7 @@
 #include <fcntl.h>
 #include <limits.h>
 #include <pthread.h>
+#include <signal.h>
 #include <stdarg.h>
 #include <stdint.h>
 #include <stdio.h>
@@ -483,9 +484,14 @@ static int add_site_dirs(const PyCfg *cfg, Text *err)
     return ok;
 }
 
-/* Initialise the interpreter of `api` (not running yet) as `cfg` says. */
+/* Initialise the interpreter of `api` (not running yet) as `cfg` says. The host keeps its SIGINT
+ * disposition: CPython's signal module installs its own SIGINT handler when first imported
+ * (whatever install_signal_handlers says), so it is imported here and the host's handler put
+ * back; Ctrl-C still stops a C tool. */
 static int start_interpreter(PyApi *api, const PyCfg *cfg, Text *err)
 {
+    struct sigaction host_sigint;
+    int have_sigint = sigaction(SIGINT, NULL, &host_sigint) == 0;
     PyConfig config;
     api->PyConfig_InitIsolatedConfig(&config);
     config.site_import = 0;           /* the recorded site directories instead, below */
@@ -503,6 +509,11 @@ static int start_interpreter(PyApi *api, const PyCfg *cfg, Text *err)
         return 0;
     }
     py = *api;                        /* the GIL is held: add the site directories */
+    PyObject *signal_module = py.PyImport_ImportModule("signal");
+    decref(signal_module);
+    py.PyErr_Clear();
+    if (have_sigint)
+        sigaction(SIGINT, &host_sigint, NULL);
     int ok = add_site_dirs(cfg, err);
     runtime.main_thread = api->PyEval_SaveThread();
     return ok;

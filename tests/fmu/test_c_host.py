@@ -1,176 +1,92 @@
-"""The FMUs under a plain C host (no Python in the host process): the recipe of docs/fmu-hosting.md.
+"""The FMUs under a plain C host (tests/fmu/c_host.c), started with a clean environment (``env -i
+HOME PATH``): no LD_PRELOAD, no PYTHONHOME/PYTHONPATH, nothing called but FMI functions. The FMU's
+own binary (fmu_src/fmi2_python.c) finds and starts the Python recorded in resources/python.cfg.
 
-A small FMI 2.0 co-simulation master in C is written into tmp_path, compiled with ``cc ... -ldl``, and
-run on the FMU's binary with ``LD_PRELOAD`` = this interpreter's libpython (the pythonfmu binary
-does not link libpython itself), ``PYTHONHOME`` = this interpreter's base prefix and ``PYTHONPATH`` =
-this environment's site-packages (numpy, scipy).
+* 10 cycles of load, instantiate, run, free, unload in one process (a tool's second run), each
+  giving the in-process model's numbers to the last bit;
+* the controller and the plant in one C process in a closed loop, equal to the same loop run
+  through FMPy;
+* an interpreter that cannot be used: fmi2Instantiate returns NULL with one log line saying what
+  is missing and how to fix it;
+* the binary links no Python symbol, and compiles without a warning;
+* the same C host and binary built with AddressSanitizer and UndefinedBehaviorSanitizer.
 """
 from __future__ import annotations
 
 import os
 import re
 import shutil
-import site
 import subprocess
-import sys
-import sysconfig
 from pathlib import Path
 
 import numpy as np
 import pytest
+from fmpy.fmi2 import FMU2Slave
 
+from cosim.fmi_binary import SOURCE, BinaryError, compile_binary
 from fmu_src.core.configs import default_config
 from fmu_src.core.stack import Controller
 from plant_model.flexible_joint import FlexibleJointParams, step
 
 N_STEPS = 100
+CYCLES = 10
 T = 0.01
-
-HOST_C = r"""
-/* Minimal FMI 2.0 co-simulation host: dlopen an FMU binary, hold one input, print one output. */
-#include <dlfcn.h>
-#include <stdarg.h>
-#include <stdio.h>
-#include <stdlib.h>
-
-typedef void *fmi2Component;
-typedef unsigned int fmi2ValueReference;
-typedef double fmi2Real;
-typedef int fmi2Boolean;
-typedef const char *fmi2String;
-typedef enum { fmi2OK, fmi2Warning, fmi2Discard, fmi2Error, fmi2Fatal, fmi2Pending } fmi2Status;
-typedef enum { fmi2ModelExchange, fmi2CoSimulation } fmi2Type;
-typedef struct {
-    void (*logger)(void *, fmi2String, fmi2Status, fmi2String, fmi2String, ...);
-    void *(*allocateMemory)(size_t, size_t);
-    void (*freeMemory)(void *);
-    void (*stepFinished)(void *, fmi2Status);
-    void *componentEnvironment;
-} fmi2CallbackFunctions;
-
-typedef fmi2Component (*Instantiate)(fmi2String, fmi2Type, fmi2String, fmi2String,
-                                     const fmi2CallbackFunctions *, fmi2Boolean, fmi2Boolean);
-typedef fmi2Status (*SetupExperiment)(fmi2Component, fmi2Boolean, fmi2Real, fmi2Real,
-                                      fmi2Boolean, fmi2Real);
-typedef fmi2Status (*Simple)(fmi2Component);
-typedef fmi2Status (*Reals)(fmi2Component, const fmi2ValueReference[], size_t, fmi2Real[]);
-typedef fmi2Status (*DoStep)(fmi2Component, fmi2Real, fmi2Real, fmi2Boolean);
-typedef void (*FreeInstance)(fmi2Component);
-
-static void logger(void *env, fmi2String name, fmi2Status status, fmi2String category,
-                   fmi2String message, ...) {
-    char text[4096];
-    va_list args;
-    va_start(args, message);
-    vsnprintf(text, sizeof text, message, args);
-    va_end(args);
-    printf("log %s status=%d [%s] %s\n", name, (int)status, category ? category : "", text);
-}
-
-static void *sym(void *lib, const char *name) {
-    void *f = dlsym(lib, name);
-    if (!f) { printf("missing symbol %s\n", name); exit(3); }
-    return f;
-}
-
-#define CHECK(call, what) do { fmi2Status s_ = (call); \
-    if (s_ != fmi2OK) { printf("%s returned status %d\n", what, (int)s_); return 4; } } while (0)
-
-int main(int argc, char **argv) {
-    if (argc != 10) {
-        fprintf(stderr, "usage: host BINARY RESOURCE_URI GUID IN_VR IN_VALUE OUT_VR OUT_NAME N H\n");
-        return 1;
-    }
-    fmi2ValueReference in_vr = (fmi2ValueReference)atoi(argv[4]);
-    fmi2Real in_value = atof(argv[5]);
-    fmi2ValueReference out_vr = (fmi2ValueReference)atoi(argv[6]);
-    const char *out_name = argv[7];
-    int n = atoi(argv[8]);
-    fmi2Real h = atof(argv[9]);
-
-    void *lib = dlopen(argv[1], RTLD_NOW | RTLD_LOCAL);
-    if (!lib) { printf("dlopen failed: %s\n", dlerror()); return 2; }
-    Instantiate instantiate = (Instantiate)sym(lib, "fmi2Instantiate");
-    SetupExperiment setup = (SetupExperiment)sym(lib, "fmi2SetupExperiment");
-    Simple enter = (Simple)sym(lib, "fmi2EnterInitializationMode");
-    Simple exit_init = (Simple)sym(lib, "fmi2ExitInitializationMode");
-    Simple terminate = (Simple)sym(lib, "fmi2Terminate");
-    Reals set_real = (Reals)sym(lib, "fmi2SetReal");
-    Reals get_real = (Reals)sym(lib, "fmi2GetReal");
-    DoStep do_step = (DoStep)sym(lib, "fmi2DoStep");
-    FreeInstance free_instance = (FreeInstance)sym(lib, "fmi2FreeInstance");
-
-    fmi2CallbackFunctions callbacks = {logger, calloc, free, NULL, NULL};
-    fmi2Component c = instantiate("c_host", fmi2CoSimulation, argv[3], argv[2], &callbacks, 0, 1);
-    if (!c) { printf("fmi2Instantiate failed\n"); return 4; }
-    CHECK(setup(c, 0, 0.0, 0.0, 0, 0.0), "fmi2SetupExperiment");
-    CHECK(enter(c), "fmi2EnterInitializationMode");
-    CHECK(exit_init(c), "fmi2ExitInitializationMode");
-    fmi2Real value;
-    for (int k = 0; k < n; k++) {
-        CHECK(set_real(c, &in_vr, 1, &in_value), "fmi2SetReal");
-        CHECK(do_step(c, k * h, h, 1), "fmi2DoStep");
-        CHECK(get_real(c, &out_vr, 1, &value), "fmi2GetReal");
-        printf("step %d t=%.17g %s=%.17g\n", k + 1, (k + 1) * h, out_name, value);
-    }
-    CHECK(terminate(c), "fmi2Terminate");
-    free_instance(c);
-    /* pythonfmu 0.7.0 binaries: shut their embedded interpreter down here. Left to exit(), the
-       library's static interpreter state is destroyed by the C++ exit handlers and then used again
-       by the library's destructor (a use after free that corrupts the heap). */
-    void (*finalize)(void) = (void (*)(void))dlsym(lib, "finalizePythonInterpreter");
-    if (finalize) finalize();
-    printf("done\n");
-    return 0;
-}
-"""
+LOOP_STEPS = 300
+HOST_SOURCE = Path(__file__).with_name("c_host.c")
+SANITIZE = ("-fsanitize=address,undefined", "-fno-omit-frame-pointer",
+            "-fno-sanitize-recover=undefined")
 
 
-def libpython() -> Path | None:
-    """This interpreter's shared libpython, or None if it was built without one."""
-    name = sysconfig.get_config_var("LDLIBRARY") or ""
-    libdir = sysconfig.get_config_var("LIBDIR") or ""
-    path = Path(libdir) / name
-    return path if (name.endswith(".so") or ".so." in name) and path.exists() else None
+def clean_env(**extra) -> dict[str, str]:
+    """What a user's C tool sees: HOME and PATH only (as ``env -i HOME="$HOME" PATH="$PATH"``)."""
+    return {"HOME": os.environ.get("HOME", "/"), "PATH": os.environ.get("PATH", "/usr/bin:/bin"),
+            **extra}
 
 
-def python_environment(preload=True) -> dict[str, str]:
-    """Environment for a C host: this interpreter and this environment's packages."""
-    env = {k: v for k, v in os.environ.items() if not k.startswith("PYTHON")}
-    env["PYTHONHOME"] = sys.base_prefix
-    env["PYTHONPATH"] = os.pathsep.join(site.getsitepackages())
-    env["PYTHONNOUSERSITE"] = "1"
-    env.pop("LD_PRELOAD", None)
-    if preload:
-        env["LD_PRELOAD"] = str(libpython())
-    return env
+def compile_host(out: Path, flags=()) -> Path:
+    compiler = shutil.which(os.environ.get("CC") or "cc")
+    if compiler is None:
+        pytest.skip("no C compiler (cc)")
+    subprocess.run([compiler, "-std=c11", "-Wall", "-Wextra", "-O1", "-g", *flags, "-o", str(out),
+                    str(HOST_SOURCE), "-ldl"], check=True, capture_output=True, text=True)
+    return out
 
 
 @pytest.fixture(scope="module")
 def c_host(tmp_path_factory) -> Path:
-    compiler = shutil.which("cc")
-    if compiler is None:
-        pytest.skip("no C compiler (cc)")
-    if libpython() is None:
-        pytest.skip("this Python has no shared libpython to LD_PRELOAD")
-    directory = tmp_path_factory.mktemp("c_host")
-    source = directory / "host.c"
-    source.write_text(HOST_C)
-    exe = directory / "host"
-    subprocess.run([compiler, "-Wall", "-O1", "-o", str(exe), str(source), "-ldl"], check=True,
-                   capture_output=True, text=True)
-    return exe
+    return compile_host(tmp_path_factory.mktemp("c_host") / "host")
 
 
-def run_host(exe, unzipped, which, input_name, input_value, output_name, env):
+def binary_of(unzipped, which) -> Path:
     directory, md = unzipped[which]
-    vr = {v.name: v.valueReference for v in md.modelVariables}
-    binary = Path(directory, "binaries", "linux64", md.coSimulation.modelIdentifier + ".so")
-    resources = Path(directory, "resources").as_uri()
+    return Path(directory, "binaries", "linux64", md.coSimulation.modelIdentifier + ".so")
+
+
+def fmu_args(unzipped, which) -> list[str]:
+    directory, md = unzipped[which]
+    return [str(binary_of(unzipped, which)), Path(directory, "resources").as_uri(), md.guid]
+
+
+def vr(unzipped, which, name) -> str:
+    return str({v.name: v.valueReference for v in unzipped[which][1].modelVariables}[name])
+
+
+def run_cycles(exe, unzipped, which, input_name, value, output_name, env, n=N_STEPS,
+               cycles=CYCLES, binary=None):
+    args = fmu_args(unzipped, which)
+    if binary is not None:
+        args[0] = str(binary)
     return subprocess.run(
-        [str(exe), str(binary), resources, md.guid, str(vr[input_name]), repr(input_value),
-         str(vr[output_name]), output_name, str(N_STEPS), repr(T)],
-        capture_output=True, text=True, timeout=300, env=env)
+        [str(exe), "cycles", *args, vr(unzipped, which, input_name), repr(value),
+         vr(unzipped, which, output_name), str(n), repr(T), str(cycles)],
+        capture_output=True, text=True, timeout=600, env=env)
+
+
+def cycle_values(stdout: str) -> dict[int, list[float]]:
+    out: dict[int, list[float]] = {}
+    for m in re.finditer(r"^cycle (\d+) step \d+ (\S+)$", stdout, re.M):
+        out.setdefault(int(m.group(1)), []).append(float(m.group(2)))
+    return out
 
 
 def expected_plant_y(u):
@@ -194,22 +110,135 @@ CASES = {
 
 
 @pytest.mark.parametrize("which", sorted(CASES))
-def test_c_host_runs_the_fmu(c_host, unzipped, which):
-    if which not in unzipped:
-        pytest.skip(f"the {which} FMU is not built yet")
+def test_ten_cycles_in_one_c_process_with_nothing_set(c_host, unzipped, which):
     input_name, value, output_name, expected = CASES[which]
-    result = run_host(c_host, unzipped, which, input_name, value, output_name,
-                      python_environment())
+    result = run_cycles(c_host, unzipped, which, input_name, value, output_name, clean_env())
     output = result.stdout + result.stderr
-    assert result.returncode == 0, output[-3000:]
-    assert output.rstrip().endswith("done"), output[-3000:]
-    values = [float(m.group(1)) for m in
-              re.finditer(rf"^step \d+ t=\S+ {re.escape(output_name)}=(\S+)$", result.stdout, re.M)]
-    assert len(values) == N_STEPS
-    assert values == expected(value)  # printed with 17 digits: the same doubles
+    assert result.returncode == 0 and output.rstrip().endswith("done"), output[-3000:]
+    values = cycle_values(result.stdout)
+    assert sorted(values) == list(range(1, CYCLES + 1))
+    want = expected(value)
+    for cycle, got in values.items():
+        assert got == want, cycle                 # printed with 17 digits: the same doubles
+    assert "log " not in result.stdout            # nothing to report
+    assert result.stdout.count(" sigint default") == CYCLES   # Ctrl-C still stops the tool
 
 
-def test_c_host_without_libpython_cannot_load_the_binary(c_host, unzipped):
-    result = run_host(c_host, unzipped, "plant", "u", 0.0, "y", python_environment(preload=False))
-    assert result.returncode == 2
-    assert "dlopen failed" in result.stdout and "undefined symbol" in result.stdout
+def fmpy_loop(unzipped, n=LOOP_STEPS, t0=-10.0):
+    """The C host's loop, through FMPy in this process."""
+    fmus = {}
+    for which in ("controller", "plant"):
+        directory, md = unzipped[which]
+        f = FMU2Slave(guid=md.guid, unzipDirectory=directory,
+                      modelIdentifier=md.coSimulation.modelIdentifier, instanceName=which)
+        f.instantiate()
+        f.setupExperiment(startTime=t0)
+        f.enterInitializationMode()
+        f.exitInitializationMode()
+        fmus[which] = (f, {v.name: v.valueReference for v in md.modelVariables})
+    (c, cv), (p, pv) = fmus["controller"], fmus["plant"]
+    rows = []
+    y = p.getReal([pv["y"]])[0]
+    for k in range(n):
+        t = t0 + k * T
+        c.setReal([cv["y"]], [y])
+        c.doStep(t, T)
+        u = c.getReal([cv["u"]])[0]
+        p.setReal([pv["u"]], [u])
+        p.doStep(t, T)
+        y = p.getReal([pv["y"]])[0]
+        rows.append((y, u))
+    for f, _ in fmus.values():
+        f.terminate()
+        f.freeInstance()
+    return rows
+
+
+def test_closed_loop_in_one_c_process_gives_fmpys_numbers(c_host, unzipped):
+    result = subprocess.run(
+        [str(c_host), "loop", *fmu_args(unzipped, "controller"), vr(unzipped, "controller", "y"),
+         vr(unzipped, "controller", "u"), *fmu_args(unzipped, "plant"),
+         vr(unzipped, "plant", "u"), vr(unzipped, "plant", "y"), str(LOOP_STEPS), repr(T),
+         "-10.0"], capture_output=True, text=True, timeout=600, env=clean_env())
+    assert result.returncode == 0 and result.stdout.rstrip().endswith("done"), \
+        (result.stdout + result.stderr)[-3000:]
+    rows = [(float(a), float(b)) for a, b in
+            re.findall(r"^step \d+ y (\S+) u (\S+)$", result.stdout, re.M)]
+    assert len(rows) == LOOP_STEPS
+    assert rows == fmpy_loop(unzipped)
+    assert any(u != 0.0 for _, u in rows)         # the controller acted (commissioning excitation)
+
+
+def _bad_config(tmp_path, **override) -> Path:
+    from cosim.fmi_binary import config_text, probe
+
+    interp = probe()
+    fields = {"version": interp.version, "executable": interp.executable,
+              "libpython": interp.libpython, "home": interp.home, "site": interp.site}
+    fields.update(override)
+    lines = [f"{k} = {v}" for k, v in fields.items() if k != "site"]
+    lines += [f"site = {d}" for d in fields["site"]]
+    path = tmp_path / "python.cfg"
+    path.write_text("\n".join(lines) + "\n")
+    assert config_text(interp)                    # the recorded form parses the same keys
+    return path
+
+
+@pytest.mark.parametrize("case,fragments", [
+    ("no libpython", ["cannot load libpython /nonexistent/libpython3.so",
+                      "nfbc fmu-python FMU --python"]),
+    ("no numpy", ["cannot import numpy", "-m pip install numpy", "nfbc fmu-python FMU --python"]),
+])
+def test_unusable_interpreter_gives_one_line_and_no_instance(c_host, unzipped, tmp_path, case,
+                                                             fragments):
+    override = {"libpython": "/nonexistent/libpython3.so"} if case == "no libpython" \
+        else {"site": ()}                         # no site-packages: the standard library only
+    cfg = _bad_config(tmp_path, **override)
+    result = run_cycles(c_host, unzipped, "plant", "u", 0.0, "y",
+                        clean_env(NFBC_FMU_PYTHON=str(cfg)), n=1, cycles=1)
+    assert result.returncode == 4 and "fmi2Instantiate failed" in result.stdout, result.stdout
+    lines = [ln for ln in result.stdout.splitlines() if ln.startswith("log ")]
+    assert len(lines) == 1, result.stdout
+    assert "status=3" in lines[0] and "FlexibleJointPlant" in lines[0]
+    for fragment in fragments:
+        assert fragment in lines[0], lines[0]
+    assert str(cfg) in lines[0]                   # which file said so
+
+
+def test_binary_links_no_python_symbol_and_compiles_without_warnings(unzipped, tmp_path):
+    nm = shutil.which("nm")
+    if nm is None:
+        pytest.skip("no nm")
+    for which in unzipped:
+        undefined = subprocess.run([nm, "-D", "--undefined-only", str(binary_of(unzipped, which))],
+                                   capture_output=True, text=True, check=True).stdout
+        assert not re.search(r"\bPy|_Py", undefined), undefined
+    try:
+        compile_binary(tmp_path / "strict.so", extra_flags=("-Werror",))
+    except BinaryError as exc:
+        if "no C compiler" in str(exc):
+            pytest.skip(str(exc))
+        raise
+    assert SOURCE.is_file()
+
+
+def test_sanitizer_build_of_host_and_binary(unzipped, tmp_path):
+    """ASan + UBSan over the binary's code paths: 3 cycles of each FMU and the closed loop.
+    (Leak checking is off: the Python runtime is deliberately never finalised.)"""
+    try:
+        host = compile_host(tmp_path / "host_asan", SANITIZE)
+        binaries = {w: compile_binary(tmp_path / w / (unzipped[w][1].coSimulation.modelIdentifier
+                                                      + ".so"), extra_flags=SANITIZE)
+                    for w in ("plant", "controller")}
+    except (subprocess.CalledProcessError, BinaryError) as exc:
+        pytest.skip(f"no sanitizer toolchain: {exc}")
+    env = clean_env(ASAN_OPTIONS="detect_leaks=0:abort_on_error=0:exitcode=99",
+                    UBSAN_OPTIONS="print_stacktrace=1:halt_on_error=1:exitcode=98")
+    for which in ("plant", "controller"):
+        input_name, value, output_name, expected = CASES[which]
+        result = run_cycles(host, unzipped, which, input_name, value, output_name, env,
+                            n=20, cycles=3, binary=binaries[which])
+        report = result.stdout[-2000:] + result.stderr[-4000:]
+        assert result.returncode == 0 and "ERROR: AddressSanitizer" not in result.stderr \
+            and "runtime error" not in result.stderr, report
+        assert all(v == expected(value)[:20] for v in cycle_values(result.stdout).values())
