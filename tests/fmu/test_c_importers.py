@@ -1,0 +1,151 @@
+"""Every FMU ``nfbc build`` writes, in two independent C importers run as a user runs them: fmusim
+(the Modelica Association's reference importer) and fmuCheck (the FMI Compliance Checker), with a
+clean environment (``env -i HOME PATH``), no option beyond step and stop time.
+
+Checked: exit status 0 (no crash, also not at exit), every output finite in every row, the numbers
+equal to FMPy's ``simulate_fmu`` with the same settings (relative 1e-12: the tools print 16-17
+digits), ClosedLoop.fmu tracking (RMS of y - y_d over 5-20 s <= 0.03 rad), and the controller run
+alone (constant y = 0: a stuck sensor) stopping with its reason shown at the tools' default log
+settings.
+
+The importers are looked for in ``$NFBC_FMI_TOOLS``, else ``../shared/tools/bin`` from the project
+root. When they are missing the tests skip, saying so, unless ``NFBC_REQUIRE_FMI_TOOLS=1`` (set by
+.ci/run): then a missing importer is a failure.
+"""
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+from pathlib import Path
+
+import fmpy
+import numpy as np
+import pytest
+
+from cosim.build import FMU_SPECS, build_fmus
+
+REPO = Path(__file__).resolve().parents[2]
+TOOLS_ENV, REQUIRE_ENV = "NFBC_FMI_TOOLS", "NFBC_REQUIRE_FMI_TOOLS"
+H = 0.01
+# FMU -> stop time (s). The controller alone stops itself at 0.72 s (see the test below).
+STOP = {"FlexibleJointPlant": 3.0, "DcMotorArm": 3.0, "NeuroFuzzyController": 2.0,
+        "PidController": 3.0, "ExactModelController": 3.0, "ClosedLoop": 20.0}
+RTOL = 1e-12
+
+
+def tools_dir() -> Path:
+    return Path(os.environ.get(TOOLS_ENV) or REPO.parent / "shared" / "tools" / "bin")
+
+
+def tool(name: str) -> Path:
+    path = tools_dir() / name
+    if path.is_file() and os.access(path, os.X_OK):
+        return path
+    why = (f"{name} not found in {tools_dir()} (the importers of ../shared/tools/bin; set "
+           f"{TOOLS_ENV} to their directory)")
+    if os.environ.get(REQUIRE_ENV) == "1":
+        pytest.fail(f"{why}; {REQUIRE_ENV}=1 makes that a failure")
+    pytest.skip(why)
+
+
+def clean_env() -> dict[str, str]:
+    return {"HOME": os.environ.get("HOME", "/"), "PATH": os.environ.get("PATH", "/usr/bin:/bin")}
+
+
+@pytest.fixture(scope="module")
+def dist(tmp_path_factory) -> dict[str, Path]:
+    """Every FMU of ``nfbc build`` (with ClosedLoop.fmu), built into a temporary dist/."""
+    out = tmp_path_factory.mktemp("dist")
+    build_fmus(out, tuple(FMU_SPECS))
+    built = {p.stem: p for p in out.glob("*.fmu")}
+    assert sorted(built) == sorted(STOP), "a new FMU needs a stop time here"
+    return built
+
+
+def read_csv(path: Path) -> dict[str, np.ndarray]:
+    with open(path, encoding="utf-8") as f:
+        names = [n.strip().strip('"') for n in f.readline().strip().split(",")]
+    data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+    return {name: data[:, i] for i, name in enumerate(names)}
+
+
+def run_fmusim(fmu: Path, stop: float, work: Path) -> tuple[dict, str]:
+    out = work / f"fmusim_{fmu.stem}.csv"
+    proc = subprocess.run([str(tool("fmusim")), "--interface-type", "cs", "--output-interval",
+                           repr(H), "--stop-time", repr(stop), "--output-file", str(out), str(fmu)],
+                          capture_output=True, text=True, timeout=900, env=clean_env(), cwd=work)
+    assert proc.returncode == 0, (proc.returncode, proc.stdout[-3000:], proc.stderr[-3000:])
+    return read_csv(out), proc.stdout + proc.stderr
+
+
+def run_fmucheck(fmu: Path, stop: float, work: Path) -> tuple[dict, str]:
+    out, log = work / f"fmucheck_{fmu.stem}.csv", work / f"fmucheck_{fmu.stem}.log"
+    proc = subprocess.run([str(tool("fmuCheck.linux64")), "-k", "cs", "-h", repr(H), "-s",
+                           repr(stop), "-o", str(out), "-e", str(log), str(fmu)],
+                          capture_output=True, text=True, timeout=900, env=clean_env(), cwd=work)
+    text = log.read_text(errors="replace") if log.exists() else ""
+    assert proc.returncode == 0, (proc.returncode, proc.stdout[-2000:], text[-3000:])
+    assert "0 Error(s)" in text and "Fatal" not in text, text[-3000:]
+    return read_csv(out), text
+
+
+def fmpy_reference(fmu: Path, stop: float) -> dict[str, np.ndarray]:
+    r = fmpy.simulate_fmu(str(fmu), stop_time=stop, output_interval=H, logger=lambda *a: None)
+    return {name: np.asarray(r[name], dtype=float) for name in r.dtype.names}
+
+
+def assert_finite(result: dict, where: str) -> None:
+    for name, column in result.items():
+        bad = ~np.isfinite(column)
+        assert not bad.any(), f"{where}: {name} not finite in {int(bad.sum())} rows"
+
+
+def assert_equal_to_fmpy(result: dict, reference: dict, where: str) -> int:
+    """Rows matched by time (the tools accumulate time: within 1e-9 s); returns rows compared.
+    Every row must have its FMPy row, but the last one after a discarded step (fmuCheck writes a
+    row at the end of the step it could not take)."""
+    t_ref, t = reference["time"], result["time"]
+    idx = np.searchsorted(t_ref, t - 1e-9)
+    ok = (idx < len(t_ref)) & (np.abs(t_ref[np.minimum(idx, len(t_ref) - 1)] - t) <= 1e-9)
+    missing = np.flatnonzero(~ok)
+    assert len(missing) == 0 or (missing.tolist() == [len(t) - 1] and t[-1] > t_ref[-1]), \
+        f"{where}: rows at t={t[missing][:5]} have no FMPy row at the same time"
+    rows = idx[ok]
+    names = [n for n in result if n != "time"]
+    assert names and all(n in reference for n in names), (names, list(reference))
+    for name in names:
+        got, want = result[name][ok], reference[name][rows]
+        err = np.abs(got - want) / np.maximum(1.0, np.abs(want))
+        assert err.max() <= RTOL, f"{where}: {name} differs from FMPy by {err.max():.3g} " \
+                                  f"(relative) at t={result['time'][ok][err.argmax()]}"
+    return int(ok.sum())
+
+
+@pytest.mark.parametrize("importer", ["fmusim", "fmuCheck"])
+@pytest.mark.parametrize("name", sorted(STOP))
+def test_fmu_runs_in_c_importer_with_fmpys_numbers(dist, tmp_path, name, importer):
+    fmu, stop = dist[name], STOP[name]
+    run = run_fmusim if importer == "fmusim" else run_fmucheck
+    result, _log = run(fmu, stop, tmp_path)
+    assert len(result["time"]) >= 50, len(result["time"])
+    assert_finite(result, f"{importer} {name}")
+    n = assert_equal_to_fmpy(result, fmpy_reference(fmu, stop), f"{importer} {name}")
+    assert n >= 50
+    if name == "ClosedLoop":
+        t, e = result["time"], result["y"] - result["y_d"]
+        window = (t >= 5.0) & (t <= 20.0)     # fmuCheck writes at most about 500 rows
+        rms = math.sqrt(float(np.mean(e[window] ** 2)))
+        assert window.sum() >= 300 and rms <= 0.03, (int(window.sum()), rms)
+
+
+@pytest.mark.parametrize("importer", ["fmusim", "fmuCheck"])
+def test_controller_alone_says_why_it_stops(dist, tmp_path, importer):
+    """fmusim and fmuCheck feed the controller its start value y = 0: after max_missing samples of
+    a stuck sensor it refuses the step (fmi2Discard, fmi2Terminated true) and says why at
+    fmi2Error, which both tools show with their default settings."""
+    run = run_fmusim if importer == "fmusim" else run_fmucheck
+    result, log = run(dist["NeuroFuzzyController"], STOP["NeuroFuzzyController"], tmp_path)
+    assert abs(result["time"][-1] - 0.72) < 0.015, result["time"][-1]
+    assert "measurement y stuck at 0.0" in log and "max_missing=50" in log, log[-2000:]
+    assert result["sensor_ok"][-1] == 0.0
