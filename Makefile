@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test bench venv clean
+.PHONY: demo test bench venv valgrind clean
 
 venv: $(STAMP)
 
@@ -19,6 +19,10 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q
+
+# memcheck on the reference importer fmusim running the plant FMU (tests/fmu/valgrind_fmusim.py)
+valgrind: $(STAMP)
+	$(PY) tests/fmu/valgrind_fmusim.py
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench.py
