@@ -1,4 +1,5 @@
-"""Build the project's FMUs with pythonfmu's builder (``FmuBuilder.build_FMU``).
+"""Build the project's FMUs with pythonfmu's builder (``FmuBuilder.build_FMU``), with the project's
+own linux64 FMI binary (:mod:`cosim.fmi_binary`, ``fmu_src/fmi2_python.c``) in place of pythonfmu's.
 
 Each FMU is staged in a temporary directory and contains, under ``resources/``:
 
@@ -125,7 +126,8 @@ FMU_SPECS: dict[str, FmuSpec] = {
 _ENTRY_TEMPLATE = '''\
 """Entry module of the {model} FMU (written by cosim/build.py; the model is {target}).
 
-pythonfmu loads this module by its FMU-unique name. It imports the copies of the project packages
+The FMU's binary imports this module by its FMU-unique name (resources/slavemodule.txt) and takes
+the class named like the model. It imports the copies of the project packages
 {packages} bundled next to it, whatever modules of those names the process already holds (another
 FMU's copies, or the host's installed project):
 
@@ -134,12 +136,14 @@ FMU's copies, or the host's installed project):
 2. this FMU's modules stay registered under private names, ``{prefix}<name>``, with ``__package__``
    to match, so that a relative import done later inside a function still finds this FMU's copy.
    (An absolute import of a project package inside a function would find the host's: don't.)
-3. pythonfmu inserts this directory at the front of sys.path on every fmi2Instantiate; it is taken
-   out again, so that later imports in the host are not served from this FMU.
+3. the binary inserts this directory at the front of sys.path to import this module (pythonfmu's:
+   on every fmi2Instantiate); it is taken out again, so that later imports in the host are not
+   served from this FMU.
 
-pythonfmu 0.7.0 executes this file again in every fmi2Instantiate (to find the slave class among its
-top-level names) and then releases one reference to this module's namespace that it never took;
-each execution therefore takes one reference first. The packages are imported only once.
+pythonfmu 0.7.0's binary (the win64 one) executes this file again in every fmi2Instantiate (to find
+the slave class among its top-level names) and then releases one reference to this module's
+namespace that it never took; each execution therefore takes one reference first. (The project's
+linux64 binary imports it once: one reference, once.) The packages are imported only once.
 """
 import ctypes as _ctypes
 import importlib

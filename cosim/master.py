@@ -150,13 +150,14 @@ def _extracted(model: ModelInfo) -> Path:
 
 
 def _release_python_state(dll) -> None:
-    """Let a pythonfmu binary drop its interpreter bookkeeping before the library is unloaded.
+    """Let a pythonfmu 0.7.0 binary drop its interpreter bookkeeping before it is unloaded.
 
-    pythonfmu 0.7.0 resets that state from a library destructor that runs after its own static
-    objects are destroyed (a use-after-destroy seen under valgrind, and occasional aborts at exit);
-    calling its exported ``finalizePythonInterpreter`` first makes that destructor a no-op. In a
-    Python host it does not finalise the host's interpreter (pythonfmu only finalises an
-    interpreter it started itself). Other FMUs do not export the symbol.
+    For FMUs made with pythonfmu's own binary (not the project's FMUs, whose linux64 binary is
+    fmu_src/fmi2_python.c and needs nothing): it resets that state from a library destructor that
+    runs after its own static objects are destroyed (a use-after-destroy seen under valgrind, and
+    occasional aborts at exit); calling its exported ``finalizePythonInterpreter`` first makes that
+    destructor a no-op. In a Python host it does not finalise the host's interpreter. FMUs without
+    the symbol are left alone.
     """
     fn = getattr(dll, "finalizePythonInterpreter", None)
     if fn is not None:

@@ -821,8 +821,9 @@ static void drain_log(Instance *c)
     if (!c->queue)
         return;
     Py_ssize_t n = py.PyList_Size(c->queue);
-    if (n < 0) {
-        py.PyErr_Clear();
+    if (n <= 0) {                     /* nothing queued (the usual case), or not a list */
+        if (n < 0)
+            py.PyErr_Clear();
         return;
     }
     for (Py_ssize_t i = 0; i < n; i++) {

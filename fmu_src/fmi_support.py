@@ -24,31 +24,37 @@ and lists its state in ``state_attributes``. Everything else is here:
 * errors never escape to the host as a crash (see below).
 
 The entry module that ``cosim/build.py`` writes into each FMU handles what concerns loading: unique
-module names, private copies of the bundled packages, and a reference pythonfmu 0.7.0 drops on every
-``fmi2Instantiate`` (docs/fmu-hosting.md).
+module names, private copies of the bundled packages, and a reference pythonfmu 0.7.0's binary drops
+on every ``fmi2Instantiate`` (docs/fmu-hosting.md).
 
-What pythonfmu 0.7.0 does with Python errors (read from its C++ layer, PySlaveInstance.cpp/fmi2.cpp)
-----------------------------------------------------------------------------------------------------
+What the FMU's binary does with the slave's results
+---------------------------------------------------
+The linux64 binary is the project's (``fmu_src/fmi2_python.c``; it passes ``fmi_binary="nfbc"``),
+the win64 one pythonfmu 0.7.0's:
+
 * ``do_step`` returning ``False`` is reported as ``fmi2Discard`` (and fmi2Terminated becomes true).
-* Any exception escaping a callback is reported as ``fmi2Fatal``; there is no path to ``fmi2Error``.
-  The wrapper then releases its references to the slave class, the instance and its log queue, and
-  releases them *again* in ``fmi2FreeInstance``. Before an exception leaves this module, the slave
-  takes one extra reference to each of those three objects (:func:`_absorb_double_release`), so that a
-  host that frees the instance after the fatal status cannot free live objects: the instance leaks
-  instead of crashing the host.
-* Messages queued by ``log()`` reach the host's logger only if the instance was created with
+* An exception escaping a callback: ``fmi2Error`` with its message, the instance then in the error
+  state (the project's binary); ``fmi2Fatal`` (pythonfmu's, which then releases the slave class,
+  the instance and its log queue, and releases them *again* in ``fmi2FreeInstance``: under that
+  binary only, before an exception leaves this module, the slave takes one extra reference to each
+  of the three (:func:`_absorb_double_release`), so that freeing the instance after the fatal status
+  cannot free live objects; the instance leaks instead of crashing the host).
+* Messages queued by ``log()`` of status warning and above always reach the host's logger (the
+  project's binary); the others, and under pythonfmu's binary all of them, only with
   ``loggingOn = fmi2True`` (or after ``fmi2SetDebugLogging``).
 
 Hence: a failing ``advance`` (non-finite input, invalid tunable parameter, integration failure) is
 logged with status error and returns ``fmi2Discard``, state unchanged; a failing ``initialize``
-(invalid parameters) is logged and returns ``fmi2Fatal`` from ``fmi2ExitInitializationMode``, which
-FMPy raises as ``FMICallException``; so do errors in get/set of values or states (an unknown value
-reference is logged as such).
+(invalid parameters) is logged and raises out of ``fmi2ExitInitializationMode``, which FMPy raises
+as ``FMICallException``; so do errors in get/set of values or states (an unknown value reference is
+logged as such).
 
-Calls out of order (FMI 2.0 section 4.2.4): ``fmi2DoStep`` before ``fmi2ExitInitializationMode`` or
-after ``fmi2Terminate`` returns ``fmi2Discard`` with a logged message; ``fmi2EnterInitializationMode``
-or ``fmi2ExitInitializationMode`` once initialised or terminated (without ``fmi2Reset``, which
-re-creates the slave) is fatal, instead of silently re-initialising the state.
+Calls out of order (FMI 2.0 section 4.2.4) are refused by the project's binary before the slave
+sees them (fmi2Error, nothing changed). For pythonfmu's binary the slave checks them itself:
+``fmi2DoStep`` before ``fmi2ExitInitializationMode`` or after ``fmi2Terminate`` returns
+``fmi2Discard`` with a logged message; ``fmi2EnterInitializationMode`` or
+``fmi2ExitInitializationMode`` once initialised or terminated (without ``fmi2Reset``, which
+re-creates the slave) raises, instead of silently re-initialising the state.
 
 The serialised state is a pickle restricted to built-in types (numpy arrays are encoded as dtype,
 shape and raw bytes), so that deserialising bytes cannot execute code or depend on which copy of a
@@ -100,7 +106,8 @@ _STATE_FORMAT = 1
 
 
 class FmuError(RuntimeError):
-    """Raised out of a pythonfmu callback (reported to the host as fmi2Fatal) after logging."""
+    """Raised out of a slave callback after logging (reported to the host as fmi2Error; as
+    fmi2Fatal by pythonfmu's binary)."""
 
 
 @dataclass(frozen=True)

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cosim.master import release_loaded_libraries, run
+from cosim.master import run
 from cosim.packaging import (CONTAINER_NAME, CONTAINER_PORTS, NS, SSP_NAME, build_container,
                              build_ssp)
 from cosim.recorder import read_result
@@ -206,7 +206,6 @@ def _run_ssp(path: Path, n: int, events: dict[int, float] = {}) -> dict[str, np.
             rows.append((ex.status().current_time, y, m_p, u))
     finally:
         del ex
-        release_loaded_libraries(MODELS)
     t_ns, y, m_p, u = (np.array(c) for c in zip(*rows))
     return {"t_ns": t_ns, "y": y, "m_p": m_p, "u": u}
 
@@ -311,7 +310,6 @@ def _run_container(directory: Path, n: int, events: dict[int, float] = {}, t0=-1
         fmu.terminate()
     finally:
         fmu.freeInstance()
-        release_loaded_libraries(MODELS)
     return {x: np.array(c) for x, c in zip(names, zip(*rows))}
 
 
