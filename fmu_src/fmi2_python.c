@@ -565,7 +565,7 @@ static int runtime_start(const char *resources, Text *err)
         return 0;
     }
     int fd = lock_file(cfg.libpython);
-    int ok = 0;
+    int ok = 0, started = 0;
     void *handle = NULL;
     if (is_initialized) {             /* a libpython is loaded but not started: start that one */
         handle = RTLD_DEFAULT;
@@ -578,17 +578,22 @@ static int runtime_start(const char *resources, Text *err)
             goto done;
         }
     }
-    if (!resolve_api(handle, &api, 1, err))
+    if (!resolve_api(handle, &api, 1, err)) {
+        text_add(err, " (%s, from %s)", handle == RTLD_DEFAULT ? "the libpython of the process"
+                 : cfg.libpython, cfg.path);
         goto done;
+    }
     long major = 0, minor = 0;
     const char *version = api.Py_GetVersion();
     if (!parse_version(version, &major, &minor) || major != PY_MAJOR_VERSION
             || minor != PY_MINOR_VERSION) {
-        text_add(err, "%s is Python %.*s but this FMU's binary was compiled for Python %d.%d",
+        text_add(err, "%s is Python %.*s but this FMU's binary was compiled for Python %d.%d "
+                 "(`nfbc fmu-python FMU --python` with that Python's executable recompiles it)",
                  cfg.libpython, (int)strcspn(version ? version : "?", " "), version ? version : "?",
                  PY_MAJOR_VERSION, PY_MINOR_VERSION);
         goto done;
     }
+    started = 1;                      /* from here on the library stays loaded */
     if (api.Py_IsInitialized()) {     /* another FMU binary of this process started it meanwhile */
         py = api;
         runtime.owned = 0;
@@ -606,6 +611,10 @@ static int runtime_start(const char *resources, Text *err)
     runtime.origin = origin.text;
     ok = 1;
 done:
+    /* a libpython refused before it ran (another version, a missing symbol) does not stay in the
+     * process's global scope, where the next attempt would find it */
+    if (!started && handle && handle != RTLD_DEFAULT)
+        dlclose(handle);
     if (fd >= 0)
         close(fd);                    /* releases the lock */
     cfg_free(&cfg);

@@ -184,15 +184,27 @@ def _bad_config(tmp_path, **override) -> Path:
     return path
 
 
+def _not_python() -> str:
+    import ctypes.util
+
+    name = ctypes.util.find_library("m")
+    if name is None:
+        pytest.skip("no libm to stand in for a library that is not libpython")
+    return name
+
+
 @pytest.mark.parametrize("case,fragments", [
     ("no libpython", ["cannot load libpython /nonexistent/libpython3.so",
                       "nfbc fmu-python FMU --python"]),
+    ("not a libpython", ["the Python runtime has no symbol Py_IsInitialized"]),
     ("no numpy", ["cannot import numpy", "-m pip install numpy", "nfbc fmu-python FMU --python"]),
 ])
 def test_unusable_interpreter_gives_one_line_and_no_instance(c_host, unzipped, tmp_path, case,
                                                              fragments):
-    override = {"libpython": "/nonexistent/libpython3.so"} if case == "no libpython" \
-        else {"site": ()}                         # no site-packages: the standard library only
+    override = {"no libpython": {"libpython": "/nonexistent/libpython3.so"},
+                "not a libpython": {"libpython": _not_python() if case == "not a libpython"
+                                    else ""},
+                "no numpy": {"site": ()}}[case]   # no site-packages: the standard library only
     cfg = _bad_config(tmp_path, **override)
     result = run_cycles(c_host, unzipped, "plant", "u", 0.0, "y",
                         clean_env(NFBC_FMU_PYTHON=str(cfg)), n=1, cycles=1)

@@ -14,6 +14,7 @@ root. When they are missing the tests skip, saying so, unless ``NFBC_REQUIRE_FMI
 """
 from __future__ import annotations
 
+import functools
 import math
 import os
 import subprocess
@@ -90,7 +91,9 @@ def run_fmucheck(fmu: Path, stop: float, work: Path) -> tuple[dict, str]:
     return read_csv(out), text
 
 
+@functools.lru_cache(maxsize=None)
 def fmpy_reference(fmu: Path, stop: float) -> dict[str, np.ndarray]:
+    """FMPy's ``simulate_fmu`` with the tools' settings (run once per FMU)."""
     r = fmpy.simulate_fmu(str(fmu), stop_time=stop, output_interval=H, logger=lambda *a: None)
     return {name: np.asarray(r[name], dtype=float) for name in r.dtype.names}
 
