@@ -18,7 +18,10 @@ outputs     u [N.m], y_d, x_hat[1..4], x_d[2..4], z[1..4], identified values f_h
             sigma_hat, K_hat, y_i, phase (0 commissioning, 1 tracking), t [s];
             the union over the shipped configurations; f_hat/g_hat of a function the chosen one
             knows (not identified) read its known value, a quantity it does not have reads 0;
-            before initialization every output reads the base configuration's initial state. An FMU built for one configuration (``nfbc build --config FILE.toml``,
+            before initialization every output reads the base configuration's initial state; y_i
+            reads 0 once the identified model run beside has drifted away (the in-process
+            simulator shows a gap). Every output is finite. An FMU built for one configuration
+            (``nfbc build --config FILE.toml``,
             cosim.build.build_config_controller) carries it as ``fmu_src/configs/builtin/FILE.toml``:
             its default ``config`` is that file and its variables are sized by it alone
             (x_hat[1..m], z[1..m], x_d[2..m], f_hat/g_hat of its identified functions, its
@@ -40,6 +43,7 @@ x_hat[1], z[1], and the derivatives of y when its state names are y, y', y'', ..
 from __future__ import annotations
 
 import functools
+import math
 from pathlib import Path
 
 from pythonfmu.enums import Fmi2Causality, Fmi2Variability
@@ -309,7 +313,11 @@ class NeuroFuzzyController(ProjectSlave):
         if st is None or self._read is None:
             return None
         if st is not self._flat_of or st.k != self._flat_k:
-            self._flat, self._flat_of, self._flat_k = self._read(st), st, st.k
+            flat = self._read(st)
+            i = self._out_index.get("y_i")
+            if i is not None and not math.isfinite(flat[i]):
+                flat[i] = 0.0             # the identified model drifted away (core: NaN, a gap)
+            self._flat, self._flat_of, self._flat_k = flat, st, st.k
         return self._flat
 
     def _use(self, ctrl) -> None:
