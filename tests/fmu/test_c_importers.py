@@ -18,9 +18,9 @@ import functools
 import math
 import os
 import subprocess
+import sys
 from pathlib import Path
 
-import fmpy
 import numpy as np
 import pytest
 
@@ -91,11 +91,24 @@ def run_fmucheck(fmu: Path, stop: float, work: Path) -> tuple[dict, str]:
     return read_csv(out), text
 
 
+_REFERENCE = """
+import sys, numpy as np, fmpy
+r = fmpy.simulate_fmu(sys.argv[1], stop_time=float(sys.argv[2]), output_interval=float(sys.argv[3]),
+                      logger=lambda *a: None)
+np.savez(sys.argv[4], **{name: np.asarray(r[name], dtype=float) for name in r.dtype.names})
+"""
+
+
 @functools.lru_cache(maxsize=None)
 def fmpy_reference(fmu: Path, stop: float) -> dict[str, np.ndarray]:
-    """FMPy's ``simulate_fmu`` with the tools' settings (run once per FMU)."""
-    r = fmpy.simulate_fmu(str(fmu), stop_time=stop, output_interval=H, logger=lambda *a: None)
-    return {name: np.asarray(r[name], dtype=float) for name in r.dtype.names}
+    """FMPy's ``simulate_fmu`` with the tools' settings (once per FMU), in a fresh interpreter:
+    simulate_fmu unpacks into a temporary directory it deletes afterwards, and the FMUs' entry
+    modules would stay imported from there in this process (docs/fmu-hosting.md, several FMUs)."""
+    out = fmu.with_name(f"{fmu.stem}_fmpy.npz")
+    subprocess.run([sys.executable, "-c", _REFERENCE, str(fmu), repr(stop), repr(H), str(out)],
+                   check=True, capture_output=True, text=True, timeout=900)
+    with np.load(out) as data:
+        return {name: data[name] for name in data.files}
 
 
 def assert_finite(result: dict, where: str) -> None:
