@@ -254,3 +254,51 @@ def test_sanitizer_build_of_host_and_binary(unzipped, tmp_path):
         assert result.returncode == 0 and "ERROR: AddressSanitizer" not in result.stderr \
             and "runtime error" not in result.stderr, report
         assert all(v == expected(value)[:20] for v in cycle_values(result.stdout).values())
+
+
+def _unpack(fmu: Path, where: Path):
+    from fmpy import extract, read_model_description
+
+    return Path(extract(str(fmu), unzipdir=str(where))), read_model_description(str(fmu))
+
+
+def test_nfbc_fmu_python_repoints_and_refuses_an_interpreter_without_numpy(c_host, fmus,
+                                                                          tmp_path, capsys):
+    """``nfbc fmu-python``: a bare virtual environment (no numpy) is refused; with
+    --allow-missing the FMU is pointed at it and a C host gets the one-line reason; pointed back
+    (and through ``--write`` + NFBC_FMU_PYTHON) it runs again."""
+    import sys
+    import zipfile
+
+    from cosim.cli import main
+    from cosim.fmi_binary import CONFIG_NAME, read_config
+
+    fmu = tmp_path / "FlexibleJointPlant.fmu"
+    shutil.copy2(fmus["plant"], fmu)
+    bare = tmp_path / "bare"
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(bare)], check=True)
+    assert main(["fmu-python", str(fmu), "--python", str(bare / "bin" / "python")]) == 2
+    assert "cannot import numpy" in capsys.readouterr().err
+    assert main(["fmu-python", str(fmu), "--python", str(bare / "bin" / "python"),
+                 "--allow-missing"]) == 0
+    with zipfile.ZipFile(fmu) as z:
+        cfg = read_config(z.read(f"resources/{CONFIG_NAME}").decode())
+    assert cfg["executable"] == [str(bare / "bin" / "python")]
+
+    def run(env, name):
+        unzipped = {"plant": _unpack(fmu, tmp_path / name)}
+        return run_cycles(c_host, unzipped, "plant", "u", 0.5, "y", env, n=3, cycles=1)
+
+    result = run(clean_env(), "bare")
+    lines = [ln for ln in result.stdout.splitlines() if ln.startswith("log ")]
+    assert result.returncode == 4 and len(lines) == 1 and "cannot import numpy" in lines[0], \
+        result.stdout
+    written = tmp_path / "this-python.cfg"                  # the override, FMU left as it is
+    assert main(["fmu-python", "--write", str(written), "--python", sys.executable]) == 0
+    result = run(clean_env(NFBC_FMU_PYTHON=str(written)), "override")
+    assert result.returncode == 0 and cycle_values(result.stdout)[1] == expected_plant_y(0.5)[:3]
+    assert main(["fmu-python", str(fmu), "--python", sys.executable]) == 0   # and back
+    result = run(clean_env(), "back")
+    assert result.returncode == 0 and cycle_values(result.stdout)[1] == expected_plant_y(0.5)[:3]
+    assert main(["fmu-python", str(fmu), "--show"]) == 0
+    assert f"executable = {sys.executable}" in capsys.readouterr().out
