@@ -56,7 +56,9 @@ def clean_env() -> dict[str, str]:
 
 @pytest.fixture(scope="module")
 def dist(tmp_path_factory) -> dict[str, Path]:
-    """Every FMU of ``nfbc build`` (with ClosedLoop.fmu), built into a temporary dist/."""
+    """Every FMU of ``nfbc build`` (with ClosedLoop.fmu), built into a temporary dist/ (once the
+    importers are known to be there)."""
+    tool("fmusim"), tool("fmuCheck.linux64")
     out = tmp_path_factory.mktemp("dist")
     build_fmus(out, tuple(FMU_SPECS))
     built = {p.stem: p for p in out.glob("*.fmu")}
