@@ -1,4 +1,5 @@
-"""Build the project's FMUs with pythonfmu's builder (``FmuBuilder.build_FMU``).
+"""Build the project's FMUs with pythonfmu's builder (``FmuBuilder.build_FMU``), with the project's
+own linux64 FMI binary (:mod:`cosim.fmi_binary`, ``fmu_src/fmi2_python.c``) in place of pythonfmu's.
 
 Each FMU is staged in a temporary directory and contains, under ``resources/``:
 
@@ -33,6 +34,8 @@ A controller FMU for one configuration file: :func:`build_config_controller` (``
 from __future__ import annotations
 
 import argparse
+import functools
+import os
 import shutil
 import sys
 import tempfile
@@ -123,7 +126,8 @@ FMU_SPECS: dict[str, FmuSpec] = {
 _ENTRY_TEMPLATE = '''\
 """Entry module of the {model} FMU (written by cosim/build.py; the model is {target}).
 
-pythonfmu loads this module by its FMU-unique name. It imports the copies of the project packages
+The FMU's binary imports this module by its FMU-unique name (resources/slavemodule.txt) and takes
+the class named like the model. It imports the copies of the project packages
 {packages} bundled next to it, whatever modules of those names the process already holds (another
 FMU's copies, or the host's installed project):
 
@@ -132,12 +136,14 @@ FMU's copies, or the host's installed project):
 2. this FMU's modules stay registered under private names, ``{prefix}<name>``, with ``__package__``
    to match, so that a relative import done later inside a function still finds this FMU's copy.
    (An absolute import of a project package inside a function would find the host's: don't.)
-3. pythonfmu inserts this directory at the front of sys.path on every fmi2Instantiate; it is taken
-   out again, so that later imports in the host are not served from this FMU.
+3. the binary inserts this directory at the front of sys.path to import this module (pythonfmu's:
+   on every fmi2Instantiate); it is taken out again, so that later imports in the host are not
+   served from this FMU.
 
-pythonfmu 0.7.0 executes this file again in every fmi2Instantiate (to find the slave class among its
-top-level names) and then releases one reference to this module's namespace that it never took;
-each execution therefore takes one reference first. The packages are imported only once.
+pythonfmu 0.7.0's binary (the win64 one) executes this file again in every fmi2Instantiate (to find
+the slave class among its top-level names) and then releases one reference to this module's
+namespace that it never took; each execution therefore takes one reference first. (The project's
+linux64 binary imports it once: one reference, once.) The packages are imported only once.
 """
 import ctypes as _ctypes
 import importlib
@@ -204,7 +210,8 @@ def _requirements(spec: FmuSpec) -> str:
 
 
 def _stage(spec: FmuSpec, staging: Path) -> tuple[Path, list[Path]]:
-    ignore = shutil.ignore_patterns("__pycache__", "*.pyc")
+    # fmi2_python.c is the FMU's binary (compiled into binaries/linux64/), not a resource
+    ignore = shutil.ignore_patterns("__pycache__", "*.pyc", "fmi2_python.c")
     tops: set[Path] = set()
     for source in spec.sources:
         src = REPO / source
@@ -248,6 +255,29 @@ def _stage(spec: FmuSpec, staging: Path) -> tuple[Path, list[Path]]:
     return entry, sorted(tops) + [requirements]
 
 
+def _install_binary(fmu: Path, model: str, staging: Path) -> None:
+    """Replace pythonfmu's linux64 binary by the project's (cosim/fmi_binary.py), recording this
+    interpreter in resources/python.cfg. Without a compiler or Python.h the FMU keeps pythonfmu's
+    binary (Python hosts only), with a note; ``NFBC_FMI_BINARY=pythonfmu`` keeps it on purpose."""
+    from .fmi_binary import BinaryError, compile_binary, install
+
+    if os.environ.get("NFBC_FMI_BINARY", "") == "pythonfmu":
+        return
+    try:
+        interp = _build_interpreter()
+        install(fmu, model, compile_binary(staging / "_fmi2_binary.so", interp), interp)
+    except BinaryError as exc:
+        print(f"build: {model} keeps pythonfmu's linux64 binary ({exc}); it then runs in Python "
+              "hosts only (docs/fmu-hosting.md)")
+
+
+@functools.lru_cache(maxsize=1)
+def _build_interpreter():
+    from .fmi_binary import probe
+
+    return probe(sys.executable, ())
+
+
 def available(name: str) -> bool:
     """Whether the repository holds the sources of FMU ``name``."""
     spec = FMU_SPECS[name]
@@ -271,6 +301,7 @@ def build_fmu(name: str, out_dir: str | Path = "dist", spec: FmuSpec | None = No
             fmu = FmuBuilder.build_FMU(entry, dest=out_dir / f"{spec.model}.fmu",
                                        project_files=project_files,
                                        canGetAndSetFMUstate=True, canSerializeFMUstate=True)
+            _install_binary(Path(fmu), spec.model, staging)
         finally:
             # The builder imports the entry module from the staging directory and leaves it in
             # sys.modules and sys.path; a later load of the built FMU in this process must import
