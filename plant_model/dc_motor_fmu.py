@@ -1,8 +1,11 @@
 """FMI 2.0 co-simulation slave of the single-link arm on a DC motor (m = 3, plant_model.dc_motor_arm).
 
 A thin wrapper of :mod:`plant_model.dc_motor_arm`: ``fmi2DoStep(t, h)`` advances the state over
-``[t, t + h]`` with the armature voltage ``u`` held (zero-order hold), by ``substeps`` classical RK4
-sub-steps of the pure model's :func:`~plant_model.dc_motor_arm.step`.
+``[t, t + h]`` with the armature voltage ``u`` held (zero-order hold), by classical RK4 sub-steps of
+the pure model's :func:`~plant_model.dc_motor_arm.step`: ``substeps`` per 0.01 s, at
+least one per step (plant_model.plant_slave.substeps_for), so any communication step is integrated
+with sub-steps of at most 0.01 s / ``substeps``, and a step of 0.01 s / j gives the states of the
+0.01 s step at its multiples, bit for bit.
 
 Variables
 ---------
@@ -13,7 +16,7 @@ output alpha, beta          the normal form y''' = alpha + beta u (to compare wi
 parameters                  J, b, K, R, L (CTMS motor), m, l (link), g; ``m`` (link mass) is tunable
                             (the scenario's load steps), the others fixed; ``x0[1..3]`` the initial
                             state (0.01 each, as the in-process simulator); ``substeps`` (Integer)
-                            RK4 sub-steps per communication step (default 10, as
+                            RK4 sub-steps per 0.01 s (default 10, as
                             :func:`plant_model.dc_motor_arm.step`).
 
 Parameter values set before ``fmi2ExitInitializationMode`` are validated there (the error names the
@@ -111,7 +114,8 @@ class DcMotorArm(PlantSlave):
                         unit=list(_STATE_UNITS),
                         description=[f"initial x{i + 1}: {n}" for i, n in enumerate(_STATE_NAMES)])
         self.integer("substeps", causality=PAR, variability=tunable(False), min=1,
-                     description="classical RK4 sub-steps per communication step")
+                     description="classical RK4 sub-steps per 0.01 s: a communication step h "
+                                 "takes ceil(h substeps / 0.01 s) equal sub-steps, at least one")
 
     # -- helpers -----------------------------------------------------------------------------
     def _normal_form(self) -> tuple[float, float]:

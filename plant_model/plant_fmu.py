@@ -1,8 +1,11 @@
 """FMI 2.0 co-simulation slave of the one-link flexible-joint manipulator (Section 5, Table 1).
 
 A thin wrapper of :mod:`plant_model.flexible_joint`: ``fmi2DoStep(t, h)`` advances the state over
-``[t, t + h]`` with the input torque ``u`` held (zero-order hold), by ``substeps`` classical RK4
-sub-steps of the pure model's :func:`~plant_model.flexible_joint.step`.
+``[t, t + h]`` with the input torque ``u`` held (zero-order hold), by classical RK4 sub-steps of
+the pure model's :func:`~plant_model.flexible_joint.step`: ``substeps`` per 0.01 s, at
+least one per step (plant_model.plant_slave.substeps_for), so any communication step is integrated
+with sub-steps of at most 0.01 s / ``substeps``, and a step of 0.01 s / j gives the states of the
+0.01 s step at its multiples, bit for bit.
 
 Variables
 ---------
@@ -14,7 +17,7 @@ output alpha, beta          its normal form y'''' = alpha + beta u (for comparis
 parameters                  every Table 1 value (a, b, J_m, J_s, J_l, J_p, m_l, m_p, k, d, c_m, c_l,
                             r, g); ``m_p`` and ``k`` are tunable (payload and spring steps), the others
                             fixed; ``x0[1..4]`` the initial state (0.01, as in the paper);
-                            ``substeps`` (Integer) RK4 sub-steps per communication step.
+                            ``substeps`` (Integer) RK4 sub-steps per 0.01 s.
 
 Parameter values set before ``fmi2ExitInitializationMode`` are validated there (the error names the
 parameter, its value and the rule); a change of ``m_p`` or ``k`` between steps takes effect in the next
@@ -115,7 +118,8 @@ class FlexibleJointPlant(PlantSlave):
                         unit=list(_STATE_UNITS),
                         description=[f"initial x{i + 1}: {n}" for i, n in enumerate(_STATE_NAMES)])
         self.integer("substeps", causality=PAR, variability=tunable(False), min=1,
-                     description="classical RK4 sub-steps per communication step")
+                     description="classical RK4 sub-steps per 0.01 s: a communication step h "
+                                 "takes ceil(h substeps / 0.01 s) equal sub-steps, at least one")
 
     # -- helpers -----------------------------------------------------------------------------
     def _functions(self) -> dict[str, float]:

@@ -181,3 +181,21 @@ def test_fixed_parameter_change_discards_the_step(dc_instance):
         inst.fmu.doStep(T, T)
     assert "plant parameter K=0.02: is fixed" in inst.messages(FMI2_ERROR)
     assert inst.get(*STATE) == before
+
+
+@pytest.mark.parametrize("j", [2, 5, 10])
+def test_steps_that_divide_0_01_s_give_the_0_01_s_states_bit_for_bit(dc_instance, j):
+    """h = 0.01 s / j integrates with the sub-steps of the 0.01 s step (``substeps`` per 0.01 s):
+    the states at the multiples of 0.01 s are the same bits."""
+    coarse, fine = dc_instance("coarse"), dc_instance("fine")
+    coarse.initialize()
+    fine.initialize()
+    us = 6.0 * np.sin(0.3 * np.arange(60)) + 2.0
+    h = T / j
+    for k, u in enumerate(us):
+        coarse.set(u=u)
+        coarse.fmu.doStep(k * T, T)
+        fine.set(u=u)
+        for i in range(j):
+            fine.fmu.doStep(k * T + i * h, h)
+        assert fine.get(*STATE) == coarse.get(*STATE), k

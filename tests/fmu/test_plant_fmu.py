@@ -123,6 +123,46 @@ def test_fmu_steps_match_the_pure_model(instantiate):
         assert inst.get(name)[0] == pytest.approx(truth[name], rel=1e-12, abs=1e-12)
 
 
+@pytest.mark.parametrize("j", [2, 5, 10])
+def test_steps_that_divide_0_01_s_give_the_0_01_s_states_bit_for_bit(instantiate, j):
+    """h = 0.01 s / j: the same RK4 sub-steps as the 0.01 s step (``substeps`` per 0.01 s), so the
+    states at the multiples of 0.01 s are the same bits (u held over each 0.01 s)."""
+    names = STATE
+    us = inputs(60, seed=j)
+    coarse, fine = instantiate("plant", name="coarse"), instantiate("plant", name="fine")
+    coarse.initialize()
+    fine.initialize()
+    h = T / j
+    for k, u in enumerate(us):
+        coarse.set(u=u)
+        coarse.fmu.doStep(k * T, T)
+        fine.set(u=u)
+        for i in range(j):
+            fine.fmu.doStep(k * T + i * h, h)
+        assert fine.get(*names) == coarse.get(*names), k
+
+
+def test_any_communication_step_is_integrated_with_bounded_sub_steps(instantiate):
+    """Long steps take ceil(h substeps / 0.01 s) sub-steps: a 0.16 s (FMPy's default for a 100 s
+    run) or 1 s step stays within 1e-7 of 0.01 s steps; a step of 0.0037 s (not dividing
+    0.01 s) agrees with the pure model at ceil(0.0037 * 20 / 0.01) = 8 sub-steps."""
+    p = FlexibleJointParams()
+    for h in (0.16, 1.0):
+        inst = instantiate("plant", name=f"h{h}")
+        inst.initialize()
+        inst.set(u=1.5)
+        inst.fmu.doStep(0.0, h)
+        x = X0
+        for _ in range(int(round(h / T))):
+            x = step(x, 1.5, T, p, SUBSTEPS)
+        assert np.max(np.abs(np.array(inst.get(*STATE)) - x)) <= 1e-7, h
+    inst = instantiate("plant", name="odd")
+    inst.initialize()
+    inst.set(u=-0.7)
+    inst.fmu.doStep(0.0, 0.0037)
+    assert inst.get(*STATE) == step(X0, -0.7, 0.0037, p, 8).tolist()
+
+
 def test_start_values_before_initialization_take_effect(instantiate):
     inst = instantiate("plant")
     x0 = {"x0[1]": 0.3, "x0[2]": -0.1, "x0[3]": 1.2, "x0[4]": 2.0}
