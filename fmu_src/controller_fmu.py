@@ -1,27 +1,38 @@
 """FMI 2.0 co-simulation slave of the observer-backstepping neuro-fuzzy controller (fmu_src.core).
 
-A thin wrapper of :class:`fmu_src.core.stack.Controller`: one ``fmi2DoStep(t, h)`` is one sample. The
-input ``y`` (and ``y_ref`` when ``ref_source = "external"``) is taken as the measurement at ``t``;
-after the call the output ``u`` is the torque to hold over ``[t, t + h]``. ``h`` must equal the
-sample period ``T`` (the FMU declares canHandleVariableCommunicationStepSize = false).
+A thin wrapper of :class:`fmu_src.core.stack.Controller`, sampled with the period ``T`` (a fixed
+parameter, 0.01 s by default) on the master's clock: the sample instants are ``t0 + j T``, ``t0`` the
+start time of ``fmi2SetupExperiment`` (fmu_src.sampling). ``fmi2DoStep(t, h)`` at a sample instant
+takes the input ``y`` (and ``y_ref`` when ``ref_source = "external"``) as that sample's
+measurement; after the call the output ``u`` is the torque to hold from ``t`` until the next sample.
+A step starting between sample instants holds ``u``. So any communication step that reaches every
+sample instant works (h = T/n, or variable steps: canHandleVariableCommunicationStepSize = true),
+with the results of h = T at the sample instants, bit for bit. A step that passes a sample instant
+and ends between two is refused (fmi2Discard, a message naming T, h and what would work). A step
+ending on a later sample instant (h = n T) is run open loop: y is taken at the communication points
+only, the samples between are interpolated linearly between them (``sensor_ok`` = 0, no
+identification, no stuck-sensor test) and ``u`` is held as the master holds it; one warning says
+that closed-loop control needs h <= T (measured: the default loop diverges within 1.4 s at h = 2T).
 
-The controller counts samples: the first ``commissioning_time / T`` steps are the commissioning
-phase (excitation, identification), tracking starts after them. The default experiment therefore
-starts at ``-commissioning_time`` (-10 s), so that FMU time equals the tracking time of the
-in-process simulator (cosim.simulate) and of the paper's figures; the output ``t`` is that tracking
-time of the last sample in any case.
+The first ``commissioning_time / T`` samples are the commissioning phase (excitation,
+identification); tracking starts at ``t0 + commissioning_time``, the output ``tracking_start``. The
+output ``t`` is the master's time of the last sample. The default experiment starts at 0 and stops
+100 s after tracking starts (``commissioning_time + 100``). The project's scenarios start at
+``-commissioning_time`` (-10 s), so that time 0 is the start of tracking, as in the paper's figures
+and the in-process simulator (cosim.simulate).
 
 Variables
 ---------
 inputs      y [rad], y_ref [rad]
 outputs     u [N.m], y_d, x_hat[1..4], x_d[2..4], z[1..4], identified values f_hat[.], g_hat[.],
-            sigma_hat, K_hat, y_i, phase (0 commissioning, 1 tracking), t [s];
+            sigma_hat, K_hat, y_i, sensor_ok, phase (0 commissioning, 1 tracking), t [s] (the
+            master's time of the last sample), tracking_start [s];
             the union over the shipped configurations; a quantity the chosen one does not have
             reads NaN. An FMU built for one configuration (``nfbc build --config FILE.toml``,
             cosim.build.build_config_controller) carries it as ``fmu_src/configs/builtin/FILE.toml``:
             its default ``config`` is that file and its variables are sized by it alone
             (x_hat[1..m], z[1..m], x_d[2..m], f_hat/g_hat of its identified functions, its
-            parameters), and its DefaultExperiment starts at its ``-commissioning_time``.
+            parameters), and its DefaultExperiment stops at its ``commissioning_time + 100``.
 parameters  ``config`` (the base configuration: "default", "paper" (fmu_src.core.configs), or a TOML
             file, relative names meaning the bundled fmu_src/configs/, e.g. "dc_motor_arm.toml"), and
             every flat design parameter of the default configuration (ControllerConfig.parameters():
@@ -48,6 +59,7 @@ from .core.config_file import load_config
 from .core.configs import default_config, paper_config
 from .core.stack import Controller, ControllerState
 from .fmi_support import ProjectSlave, tunable
+from .sampling import SampledSlave
 
 __all__ = ["NeuroFuzzyController"]
 
@@ -172,22 +184,23 @@ def _outputs_of_all_configs() -> tuple[str, ...]:
     return tuple(names)
 
 
-class NeuroFuzzyController(ProjectSlave):
+class NeuroFuzzyController(SampledSlave, ProjectSlave):
     """The controller stack as an FMI 2.0 co-simulation slave (see the module docstring)."""
 
     description = ("Observer backstepping neuro-fuzzy controller: ANFIS identifier with RLS, "
                    "high-gain observer (12), backstepping with smooth VSC; one sample per step")
     author = "nfbc project"
     version = "0.1.0"
-    model_options = {"canHandleVariableCommunicationStepSize": False}
-    state_attributes = ("params", "host_set", "base", "y", "y_ref")
+    model_options = {"canHandleVariableCommunicationStepSize": True}
+    state_attributes = ("params", "host_set", "base", "y", "y_ref", "start_time", "point")
 
     def __init__(self, **kwargs):
         builtin = builtin_config()
         cfg = default_config() if builtin is None else _cached_config(builtin)
-        start = -cfg.commissioning_time
-        self.default_experiment_values = (start, 100.0, cfg.T)
+        self.default_experiment_values = (0.0, cfg.commissioning_time + 100.0, cfg.T)
         super().__init__(**kwargs)
+        self.start_time = 0.0             # the master's start time (fmi2SetupExperiment)
+        self.point: tuple | None = None   # (t, y, y_ref) of the last communication point
         self.base = builtin or "default"
         self._builtin = builtin
         self.params: dict[str, float | int | bool | str] = dict(cfg.parameters())
@@ -211,6 +224,11 @@ class NeuroFuzzyController(ProjectSlave):
                   description="external reference (used when ref_source = 'external')")
         for name in (_outputs_of_all_configs() if builtin is None else _builtin_outputs(builtin)):
             self._register_output(name)
+        self._out_names.append("tracking_start")
+        self.real("tracking_start", causality=OUT, variability=Fmi2Variability.discrete, unit="s",
+                  description="the master's time at which tracking starts: start time + "
+                              "commissioning_time", getter=lambda: self._output("tracking_start"),
+                  initial_depends=["commissioning_time"])
         self.string("config", causality=PAR, variability=Fmi2Variability.fixed, attr="base",
                     description="base configuration the parameters apply to: 'default', 'paper', or "
                                 "a .toml file (relative names: the bundled fmu_src/configs/)"
@@ -234,7 +252,7 @@ class NeuroFuzzyController(ProjectSlave):
         unit, text = {
             "u": ("N.m", "control torque, held over the step just taken"),
             "y_d": ("rad", "desired output y_d (reference filter output)"),
-            "t": ("s", "tracking time of the last sample (negative while commissioning)"),
+            "t": ("s", "the master's time of the last sample"),
             "y_i": ("rad", "output of the identified system (4) run in parallel, driven by u"),
             "sigma_hat": ("rad/s4", "extended observer state sigma_hat (lumped model error)"),
             "K_hat": (None, "sum of |K_hat|, the adaptive VSC bounds"),
@@ -264,7 +282,7 @@ class NeuroFuzzyController(ProjectSlave):
         unit, text = {
             "u": (None, "control in the plant's input unit, held over the step just taken"),
             "y_d": ("rad", "desired output y_d (reference filter output)"),
-            "t": ("s", "tracking time of the last sample (negative while commissioning)"),
+            "t": ("s", "the master's time of the last sample"),
             "y_i": ("rad", "output of the identified system (4) run in parallel, driven by u"),
             "sigma_hat": (None, "extended observer state sigma_hat (lumped model error)"),
             "K_hat": (None, "sum of |K_hat|, the adaptive VSC bounds"),
@@ -289,6 +307,8 @@ class NeuroFuzzyController(ProjectSlave):
         configuration does not have."""
         values = self._outputs_now()
         if values is None:
+            if name == "tracking_start":
+                return self.tracking_start()
             return 0.0 if name == "u" else math.nan
         return values[self._out_index[name]]
 
@@ -298,8 +318,18 @@ class NeuroFuzzyController(ProjectSlave):
         if st is None or self._read is None:
             return None
         if st is not self._flat_of or st.k != self._flat_k:
-            self._flat, self._flat_of, self._flat_k = self._read(st), st, st.k
+            flat = self._read(st)
+            start = self.tracking_start()
+            flat[self._out_index["tracking_start"]] = start
+            i = self._out_index.get("t")
+            if i is not None:   # the master's time of the last sample (the core's is tracking time)
+                flat[i] = self.start_time + (st.k - 1) * self._cfg.T
+            self._flat, self._flat_of, self._flat_k = flat, st, st.k
         return self._flat
+
+    def tracking_start(self) -> float:
+        """The master's time at which tracking starts (start time + commissioning_time)."""
+        return self.start_time + self._cfg.commissioning_time
 
     def _use(self, ctrl) -> None:
         self._read = ctrl.output_reader(self._out_names)
@@ -365,13 +395,13 @@ class NeuroFuzzyController(ProjectSlave):
     def initialize(self):
         self._cfg, self._ctrl, self._applied = self._configure()
         self.state = self._ctrl.initial_state()
+        self.point = None
         self._use(self._ctrl)
         self._params_changed = False
 
     def advance(self, t, h):
         ctrl, cfg = self._ctrl, self._cfg
-        if abs(h - cfg.T) > 1e-9 * cfg.T:
-            raise ValueError(f"communication step h={h!r}: must equal the sample period T={cfg.T!r}")
+        plan = self._plan(cfg.T, t, h, self.state.k)
         if self.base != self._configured_base:
             raise ValueError(f"controller parameter config={self.base!r}: is fixed, it cannot "
                              "change after initialization")
@@ -388,7 +418,12 @@ class NeuroFuzzyController(ProjectSlave):
             cfg, ctrl, chosen = self._configure()
         y = float(self.y)
         y_ref = float(self.y_ref) if cfg.ref_source == "external" else None
-        ctrl.step(self.state, y, y_ref)   # leaves the state unchanged when it raises
+        self.state = self._take_samples(
+            plan, self.state, t, y, y_ref,
+            step=lambda s, y, r, gap: ctrl.step(s, y, r, after_gap=gap),
+            bridge=lambda s, y, r: ctrl.bridge(s, y, r, identify=False),
+            copy=ControllerState.copy)
+        self._warn_coarse(plan, h, cfg.T)
         if ctrl is not self._ctrl:
             self._use(ctrl)
         self._cfg, self._ctrl, self._applied = cfg, ctrl, chosen

@@ -1,18 +1,23 @@
 """FMI 2.0 co-simulation slave of the PID baseline (:mod:`fmu_src.core.pid`), with the interface of
-the adaptive controller FMU: input ``y`` (and ``y_ref``), output ``u``, one sample per
-``fmi2DoStep``.
+the adaptive controller FMU: input ``y`` (and ``y_ref``), output ``u``, sampled with the period
+``T`` on the master's clock as the adaptive controller is (fmu_src.sampling: any communication
+step reaching every sample instant, h = T/n or variable steps, gives the samples of h = T; a step
+of n T runs open loop with y interpolated between the communication points and u held, and one
+warning).
 
 It tracks the reference of a controller configuration (parameter ``config``, as the adaptive
 controller's: "default" = fmu_src/configs/flexible_joint.toml, or a bundled/absolute .toml file) and
-counts samples the same way: the first ``commissioning_time / T`` steps precede tracking (the PID
-regulates ``y`` to 0 meanwhile), so a scenario written for the adaptive controller (start at
-``-commissioning_time``) runs unchanged with this FMU.
+counts samples the same way: the first ``commissioning_time / T`` samples precede tracking (the PID
+regulates ``y`` to 0 meanwhile), which starts at the output ``tracking_start`` = start time +
+``commissioning_time``; so a scenario written for the adaptive controller runs unchanged with this
+FMU.
 
 Variables
 ---------
 inputs      y [rad], y_ref [rad] (used when ref_source = "external")
 outputs     u [N.m] (the plant's input unit: V for the DC-motor arm), y_d [rad], e = y_d - y [rad],
-            P, I, D, u_ff (the terms of u), phase (0 before tracking, 1 tracking), t [s]
+            P, I, D, u_ff (the terms of u), phase (0 before tracking, 1 tracking), t [s] (the
+            master's time of the last sample), tracking_start [s]
 parameters  ``config``; the gains ``Kp, Ki, Kd, Tf, Tt, u_max, ff[1..4]`` (tunable; their start
             values are the tuned gains of the default configuration, fmu_src.core.pid.TUNED); the
             reference and time base of the configuration: ``T, ref_source, ref_order, ref_pole,
@@ -33,6 +38,7 @@ from .core.configs import default_config
 from .core.pid import TUNED, PidGains, PidState
 from .core.pid import PidController as PidCore
 from .fmi_support import ProjectSlave, tunable
+from .sampling import SampledSlave
 
 __all__ = ["PidController"]
 
@@ -70,7 +76,9 @@ _OUTPUTS = {
     "I": ("N.m", "integrator (for the next sample)"),
     "D": ("N.m", "filtered derivative term of u"),
     "u_ff": ("N.m", "feed-forward term of u"),
-    "t": ("s", "tracking time of the last sample (negative before tracking)"),
+    "t": ("s", "the master's time of the last sample"),
+    "tracking_start": ("s", "the master's time at which tracking starts: start time + "
+                            "commissioning_time"),
 }
 
 
@@ -85,20 +93,22 @@ def _gains(values: dict[str, float]) -> PidGains:
                     ff=tuple(float(values[f"ff[{i}]"]) for i in range(1, 5)))
 
 
-class PidController(ProjectSlave):
+class PidController(SampledSlave, ProjectSlave):
     """The PID baseline as an FMI 2.0 co-simulation slave (see the module docstring)."""
 
     description = ("PID baseline on y (derivative filter, back-calculation anti-windup, optional "
                    "reference feed-forward), tracking the adaptive controller's reference")
     author = "nfbc project"
     version = "0.1.0"
-    model_options = {"canHandleVariableCommunicationStepSize": False}
-    state_attributes = ("params", "host_set", "base", "y", "y_ref", "out")
+    model_options = {"canHandleVariableCommunicationStepSize": True}
+    state_attributes = ("params", "host_set", "base", "y", "y_ref", "out", "start_time", "point")
 
     def __init__(self, **kwargs):
         cfg = default_config()
-        self.default_experiment_values = (-cfg.commissioning_time, 100.0, cfg.T)
+        self.default_experiment_values = (0.0, cfg.commissioning_time + 100.0, cfg.T)
         super().__init__(**kwargs)
+        self.start_time = 0.0
+        self.point: tuple | None = None
         self.base = "default"
         ref = cfg.parameters()
         self.params: dict[str, float | int | str] = {
@@ -119,7 +129,7 @@ class PidController(ProjectSlave):
         for name, (unit, text) in _OUTPUTS.items():
             self.real(name, causality=OUT, variability=Fmi2Variability.discrete, unit=unit,
                       description=text, getter=lambda name=name: float(self.out.get(name, 0.0)),
-                      initial_depends=[])
+                      initial_depends=["commissioning_time"] if name == "tracking_start" else [])
         self.integer("phase", causality=OUT, variability=Fmi2Variability.discrete,
                      description="phase: 0 before tracking, 1 tracking",
                      getter=lambda: int(self.out.get("phase", 0)), initial_depends=[])
@@ -173,13 +183,16 @@ class PidController(ProjectSlave):
     def initialize(self):
         self._ctrl, self._applied, self._effective = self._configure()
         self.pid = self._ctrl.initial_state()
-        self.out = {"u": 0.0, "phase": float(self.pid.phase)}
+        self.point = None
+        self.out = {"u": 0.0, "phase": float(self.pid.phase),
+                    "tracking_start": self._tracking_start(self._effective)}
+
+    def _tracking_start(self, effective: dict) -> float:
+        return self.start_time + float(effective["commissioning_time"])
 
     def advance(self, t, h):
         ctrl = self._ctrl
-        if abs(h - ctrl.T) > 1e-9 * ctrl.T:
-            raise ValueError(f"communication step h={h!r}: must equal the sample period "
-                             f"T={ctrl.T!r}")
+        plan = self._plan(ctrl.T, t, h, self.pid.k)
         chosen = {name: self.params[name] for name in self.host_set}
         effective = self._effective
         if chosen != self._applied:
@@ -188,10 +201,16 @@ class PidController(ProjectSlave):
                 raise ValueError(f"PID parameter {fixed[0]}={chosen[fixed[0]]!r}: is fixed, it "
                                  "cannot change after initialization")
             ctrl, chosen, effective = self._configure()
-        work = self.pid.copy()
-        ctrl.step(work, float(self.y), float(self.y_ref) if ctrl.external else None)
+        work = self._take_samples(
+            plan, self.pid.copy(), t, float(self.y), float(self.y_ref) if ctrl.external else None,
+            step=lambda s, y, r, gap: ctrl.step(s, y, r), bridge=ctrl.bridge, copy=PidState.copy)
+        self._warn_coarse(plan, h, ctrl.T)
         self._ctrl, self._applied, self._effective, self.pid = ctrl, chosen, effective, work
-        self.out = ctrl.outputs(work)
+        out = ctrl.outputs(work)
+        start = self._tracking_start(effective)
+        out["t"] = self.start_time + (work.k - 1) * ctrl.T   # the master's time of that sample
+        out["tracking_start"] = start
+        self.out = out
 
     def capture_state(self):
         state = super().capture_state()

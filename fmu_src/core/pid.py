@@ -223,6 +223,23 @@ class PidController:
         state.k += 1
         return u
 
+    def bridge(self, state: PidState, y: float, y_ref: float | None = None) -> float:
+        """A sample no communication point reaches (a master step longer than ``T``): ``y`` is
+        the value to use for it (e.g. interpolated between the communication points around it).
+        The reference, the derivative filter and the integrator advance as in :meth:`step`, but
+        the control stays ``u_(k-1)``, which the master holds over its step (the integrator's
+        back-calculation sees the held value). Returns it; ``state`` is left unchanged when it
+        raises (a non-finite ``y``)."""
+        held = state.u
+        work = state.copy()
+        self.step(work, y, y_ref)
+        if math.isfinite(self.gains.Tt):
+            # the integrator's back-calculation term with the torque actually applied
+            work.I += self.T * (held - work.u) / self.gains.Tt
+        work.u = held
+        state.__dict__.update(work.__dict__)
+        return held
+
     def outputs(self, state: PidState) -> dict[str, float]:
         """Named outputs after the last step (FMU output names)."""
         g = self.gains

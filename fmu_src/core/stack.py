@@ -303,8 +303,13 @@ class Controller:
         return F, grad_F1
 
     # ---- the step ------------------------------------------------------------------------------
-    def step(self, state: ControllerState, y: float, y_ref: float | None = None) -> float:
+    def step(self, state: ControllerState, y: float, y_ref: float | None = None, *,
+             after_gap: bool = False) -> float:
         """Take the sample ``y_k``, advance every part, and return ``u_k`` (to hold until k+1).
+
+        ``after_gap``: the first measurement after samples :meth:`bridge` bridged. The stuck-sensor
+        test compares successive measurements ``T`` apart; across bridged samples they are not, so
+        it restarts there instead of counting a repeated value.
 
         Raises
         ------
@@ -322,7 +327,7 @@ class Controller:
                     f"measurement y missing (NaN) for {state.missing + 1} consecutive samples at "
                     f"t={self.time(state):.4f} s (max_missing={self.config.max_missing})")
         fast = self.fast
-        if fast is not None and y == y and y != state.y_raw and state.k > 0:
+        if fast is not None and y == y and (y != state.y_raw or after_gap) and state.k > 0:
             t_idx = state.k - self.n_comm
             r = 0.0
             if t_idx > 0:
@@ -335,14 +340,47 @@ class Controller:
                 if u is not None:
                     return u
         with np.errstate(all="ignore"):         # non-finite results are detected and reported
+            if after_gap:
+                return self._step(state, y, y_ref, after_gap=True)
             return self._step(state, y, y_ref)
 
-    def _step(self, state: ControllerState, y: float, y_ref: float | None) -> float:
+    def bridge(self, state: ControllerState, y: float = math.nan, y_ref: float | None = None,
+               identify: bool = True) -> float:
+        """A sample that no communication point reaches (a master step longer than ``T``).
+
+        ``y`` is the value to use for it: NaN bridges it on the model as a dropped sample is (the
+        observer runs open loop, the filters take its estimate of y, no identification); a number
+        (e.g. y interpolated between the communication points around it) is used as a measurement,
+        with identification only if ``identify``. Either way it is scheduled, not a sensor fault:
+        ``sensor_ok`` = 0 for it, it does not count toward ``max_missing`` nor enter the
+        stuck-sensor test, and the control stays ``u_(k-1)``, which the master holds over its step
+        (``K_hat`` holds with it). Returns that held ``u``.
+
+        Raises
+        ------
+        ControllerError
+            Before the first sample (nothing to bridge from), a non-finite ``y`` other than NaN, or
+            a numerical failure; ``state`` is then left as it was.
+        """
+        y = float(y)
+        if state.k == 0:
+            raise ControllerError("the first sample cannot be bridged: it needs a measurement y")
+        if math.isinf(y):
+            raise ControllerError(f"bridged sample y={y!r} at t={self.time(state):.4f} s is not finite")
+        with np.errstate(all="ignore"):
+            return self._step(state, y, y_ref, bridged=True, identify=identify)
+
+    def _step(self, state: ControllerState, y: float, y_ref: float | None,
+              bridged: bool = False, after_gap: bool = False, identify: bool = True) -> float:
         cfg, m, T = self.config, self.m, self.config.T
         work = state.copy()
         F, grad_F1 = self._model(work.theta if self._observer_uses_model(work) else self.theta_prior)
         missing = math.isnan(y)
-        if not missing and work.k > 0:
+        if bridged:
+            pass                              # scheduled: no stuck-sensor test
+        elif not missing and work.k > 0 and after_gap:
+            work.y_raw, work.frozen = y, 0
+        elif not missing and work.k > 0:
             self._freeze_check(work, y)
             if work.sensor_ok == 0.0 and work.frozen > 0:
                 missing = True                # a stuck sensor's samples are not measurements
@@ -357,27 +395,30 @@ class Controller:
             if missing:
                 # A dropped (or stuck) sample: the observer runs on its model alone, the filters
                 # take its estimate of y, identification pauses (and for id_recover samples after).
-                work.missing += 1
-                work.id_quiet = cfg.id_recover
+                # A bridged one (scheduled, see bridge()) pauses it for this sample only.
+                if not bridged:
+                    work.missing += 1
+                    work.id_quiet = cfg.id_recover
                 self._advance_observer(work, work.y_prev, u_prev, F, grad_F1, open_loop=True)
                 y = float(work.xe[0])
                 if self.C is not None:
                     self.svf_y.advance(work.wy, work.y_prev, y)
                     self.svf_u.advance(work.wu, u_prev, u_prev)
             else:
-                work.missing = 0
+                if not bridged:
+                    work.missing = 0
                 if self.C is not None:
                     self.svf_y.advance(work.wy, work.y_prev, y)
                     self.svf_u.advance(work.wu, u_prev, u_prev)
-                    if self._identifying(work) and work.id_quiet == 0:
+                    if self._identifying(work) and work.id_quiet == 0 and identify:
                         self._rls_filter(work, y)
                 self._advance_observer(work, y, u_prev, F, grad_F1)
-            if work.id_quiet > 0 and not missing:
+            if work.id_quiet > 0 and not missing and not bridged:
                 work.id_quiet -= 1
             if work.phase == PHASE_TRACKING:
                 self._advance_identified_system(work, u_prev, F)
             if (cfg.identify and cfg.id_data == "observer" and self._identifying(work)
-                    and not missing and work.id_quiet == 0):
+                    and not missing and work.id_quiet == 0 and identify):
                 self._rls_observer(work, y, u_prev, F, grad_F1)
         t_idx = work.k - self.n_comm
         if t_idx == 0 and work.phase == PHASE_COMMISSIONING:
@@ -417,6 +458,13 @@ class Controller:
             work.diag[0] = yd[0]
             work.diag[1:1 + m] = out["z"]
             work.diag[1 + m:1 + 2 * m] = out["x_d"]
+        if bridged:
+            # the master holds the torque of the last measured sample over its whole step
+            u = state.u
+            work.sensor_ok = 0.0
+            if out is not None:
+                work.K[:] = K_before
+                work.mem[m] = u
         if math.isfinite(cfg.u_max):
             u = min(max(u, -cfg.u_max), cfg.u_max)
         if not math.isfinite(u):

@@ -41,11 +41,13 @@ def test_config_built_controller_passes_fmpy_validate(dc_controller):
 
 # ------------------------------------------------------------------------ PID
 def test_pid_fmu_in_closed_loop_equals_the_core(dist, instantiate):
-    """From the FMU's default start (-10 s: regulation to 0), 2 s into tracking."""
+    """From the FMU's default start (0 s: regulation to 0 until tracking starts at 10 s), 2 s
+    into tracking."""
     inst = instantiate(dist / "PidController.fmu", "pid")
     de = inst.md.defaultExperiment
     cfg = default_config()
-    assert float(de.startTime) == -cfg.commissioning_time and float(de.stepSize) == cfg.T
+    assert float(de.startTime) == 0.0 and float(de.stepSize) == cfg.T
+    assert float(de.stopTime) == cfg.commissioning_time + 100.0
     inst.initialize(float(de.startTime))
     core = PidController.from_config(cfg)
     state = core.initial_state()
@@ -63,7 +65,9 @@ def test_pid_fmu_in_closed_loop_equals_the_core(dist, instantiate):
         x_b = fj.step(x_b, expected[-1], T, p)
     np.testing.assert_array_equal(got, expected)
     out = core.outputs(state)
-    assert inst.get("y_d", "e", "I", "D", "t") == [out[k] for k in ("y_d", "e", "I", "D", "t")]
+    assert inst.get("y_d", "e", "I", "D") == [out[k] for k in ("y_d", "e", "I", "D")]
+    # the master's time of the last sample, and the start of tracking on that clock
+    assert inst.get("t", "tracking_start") == [(n - 1) * T, cfg.commissioning_time]
     assert inst.fmu.getInteger([inst.vars["phase"].valueReference]) == [1]
     assert inst.get("Kp", "u_max") == [TUNED["default"].Kp, TUNED["default"].u_max]
 
@@ -217,7 +221,9 @@ def test_config_built_controller_is_sized_by_its_configuration(dc_controller, un
     _, md = unpacked(dc_controller)
     cfg = load_config(DC_CONFIG)
     assert md.coSimulation.modelIdentifier == "ArmController"
-    assert float(md.defaultExperiment.startTime) == -cfg.commissioning_time == -14.0
+    de = md.defaultExperiment      # from 0: 14 s of commissioning, then 100 s of tracking
+    assert (float(de.startTime), float(de.stopTime)) == (0.0, cfg.commissioning_time + 100.0)
+    assert cfg.commissioning_time == 14.0
     by_name = {v.name: v for v in md.modelVariables}
     outputs = {v.name for v in md.modelVariables if v.causality == "output"}
     assert {"x_hat[1]", "x_hat[2]", "x_hat[3]", "z[3]", "x_d[2]", "x_d[3]", "f_hat[3]",

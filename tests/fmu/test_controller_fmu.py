@@ -26,8 +26,8 @@ class Loop:
     """The pure plant model in closed loop with a controller (the FMU or the in-process core):
     y_k = x1(t_k) -> controller -> u_k held over [t_k, t_k + T]."""
 
-    def __init__(self, x0=X0, p=PLANT):
-        self.x, self.p, self.k = np.array(x0, dtype=float), p, 0
+    def __init__(self, x0=X0, p=PLANT, k=0):
+        self.x, self.p, self.k = np.array(x0, dtype=float), p, k
 
     def run(self, controller_step, n, y_refs=None):
         us = []
@@ -95,11 +95,12 @@ def test_model_description_exposes_every_design_parameter(controller_fmu, unzipp
     _, md = unzipped["controller"]
     cs = md.coSimulation
     assert cs.canGetAndSetFMUstate and cs.canSerializeFMUstate
-    assert not cs.canHandleVariableCommunicationStepSize
+    assert cs.canHandleVariableCommunicationStepSize      # any steps reaching the sample instants
     de = md.defaultExperiment
     cfg = default_config()
+    # from 0: commissioning, then 100 s of tracking from tracking_start = 0 + commissioning_time
     assert (float(de.startTime), float(de.stopTime), float(de.stepSize)) == \
-        (-cfg.commissioning_time, 100.0, cfg.T)
+        (0.0, cfg.commissioning_time + 100.0, cfg.T)
     by_name = {v.name: v for v in md.modelVariables}
     types = {bool: "Boolean", int: "Integer", str: "String", float: "Real"}
     for name, value in cfg.parameters().items():
@@ -117,6 +118,8 @@ def test_model_description_exposes_every_design_parameter(controller_fmu, unzipp
     assert by_name["u"].unit == "N.m" and by_name["y"].unit == "rad"
     assert by_name["y"].causality == by_name["y_ref"].causality == "input"
     assert all(u.dependencies == [] for u in md.outputs)  # u is computed in doStep only
+    assert by_name["tracking_start"].causality == "output" and by_name["tracking_start"].unit == "s"
+    assert "master's time" in by_name["t"].description
 
 
 # ------------------------------------------------------------------------ agreement with the core
@@ -129,7 +132,11 @@ def test_fmu_equals_the_core_sample_by_sample(instantiate):
     got, expected = run_both(inst, ctrl, state, cfg.n_commissioning + 150)
     np.testing.assert_array_equal(got, expected)
     names = [n for n in ctrl.outputs(state) if n != "phase"]
-    assert inst.get(*names) == [ctrl.outputs(state)[n] for n in names]
+    core = ctrl.outputs(state)
+    # t: the master's time (started at 0) of the last sample, k - 1 = n_commissioning + 149
+    core["t"] = (cfg.n_commissioning + 149) * T
+    assert inst.get(*names) == [core[n] for n in names]
+    assert inst.get("tracking_start") == [cfg.commissioning_time]
     assert inst.fmu.getInteger([inst.vr["phase"]]) == [1]
 
 
@@ -288,13 +295,13 @@ def test_state_restores_parameters_changed_since(instantiate):
     loop.run(fmu_step(inst), 20)
     x_saved = loop.x.copy()
     state = inst.fmu.getFMUstate()
-    reference = Loop(x_saved).run(fmu_step(inst), 40)
+    reference = Loop(x_saved, k=20).run(fmu_step(inst), 40)
     inst.fmu.setFMUstate(state)
     inst.set(**{"c[1]": 5.0})
-    Loop(x_saved).run(fmu_step(inst), 10)
+    Loop(x_saved, k=20).run(fmu_step(inst), 10)
     inst.fmu.setFMUstate(state)
     assert inst.get("c[1]") == [default_config().c[0]]
-    np.testing.assert_array_equal(Loop(x_saved).run(fmu_step(inst), 40), reference)
+    np.testing.assert_array_equal(Loop(x_saved, k=20).run(fmu_step(inst), 40), reference)
 
 
 def test_reset_returns_to_the_initial_state(instantiate):
@@ -374,17 +381,6 @@ def test_non_finite_measurement_discards_the_step_and_keeps_u(instantiate, bad):
     np.testing.assert_array_equal(a.run(fmu_step(inst), 20), b.run(core_step(ctrl, state), 20))
 
 
-@pytest.mark.parametrize("h", [0.005, 0.02, 0.05])
-def test_communication_step_other_than_the_sample_period_is_discarded(instantiate, h):
-    inst = instantiate("controller")
-    init(inst, QUICK)
-    inst.set(y=0.1)
-    with pytest.raises(FMICallException) as info:
-        inst.fmu.doStep(0.0, h)
-    assert info.value.status == FMI2_DISCARD
-    assert f"h={h!r}" in inst.messages(FMI2_ERROR) and "sample period" in inst.messages(FMI2_ERROR)
-
-
 def test_invalid_tunable_and_fixed_changes_mid_run_are_discarded(instantiate):
     inst = instantiate("controller")
     init(inst, QUICK)
@@ -402,21 +398,24 @@ def test_invalid_tunable_and_fixed_changes_mid_run_are_discarded(instantiate):
 
 def test_fmpy_simulate_command_runs_the_controller_standalone(controller_fmu, tmp_path, fmpy_cmd, run):
     """`fmpy simulate NeuroFuzzyController.fmu --output-interval 0.01` with y held at 0: the FMU
-    starts at its default start time (-10 s, commissioning), then starts tracking y_d with a finite
-    u. (A y that stays constant while y_d moves is a stuck sensor: flagged after 0.05 s, bridged on
-    the model for max_missing samples, then refused -- so this stops before that.)"""
+    starts at its default start time 0 (commissioning), then starts tracking y_d at
+    tracking_start = 10 s with a finite u. (A y that stays constant while y_d moves is a stuck
+    sensor: flagged after 0.05 s, bridged on the model for max_missing samples, then refused -- so
+    this stops before that.)"""
     out = tmp_path / "out.csv"
     result = run([*fmpy_cmd, "simulate", str(controller_fmu), "--output-interval", "0.01",
-                  "--stop-time", "0.3", "--output-file", str(out)])
+                  "--stop-time", "10.3", "--output-file", str(out)])
     assert result.returncode == 0, result.stdout + result.stderr
     rows = np.genfromtxt(out, delimiter=",", names=True)
-    assert rows["time"][0] == pytest.approx(-10.0)
+    assert rows["time"][0] == 0.0 and rows["time"][-1] == pytest.approx(10.3)
     assert np.allclose(np.diff(rows["time"]), 0.01)           # the step is the sample period
     assert np.all(np.isfinite(rows["u"]))
+    assert np.all(rows["tracking_start"] == 10.0)
     # fmpy simulate records the outputs at the end of each step: the row at t holds the sample of
-    # t - h (the row at 0 is the last commissioning sample)
-    assert np.all(rows["phase"][rows["time"] > 1e-9] == 1)
-    assert np.all(rows["phase"][rows["time"] < 1e-9] == 0)
+    # t - h (the row at 10 s is the last commissioning sample), whose time is the output t
+    np.testing.assert_allclose(rows["t"][1:], rows["time"][:-1], rtol=0, atol=1e-9)
+    assert np.all(rows["phase"][rows["time"] > 10.0 + 1e-9] == 1)
+    assert np.all(rows["phase"][rows["time"] < 10.0 + 1e-9] == 0)
     assert rows["y_d"][-1] > 0.001                             # the reference has started
     assert rows["sensor_ok"][-1] == 0.0                        # and y = 0 is flagged as stuck
 

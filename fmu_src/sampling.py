@@ -1,0 +1,177 @@
+"""The sample clock of a sampled controller FMU: which samples a communication step takes.
+
+A sampled controller (period ``T``) is stepped by a master whose communication points need not be
+its sample instants. The instants are the master's times ``t0 + j T`` (``t0`` the start time of
+``fmi2SetupExperiment``, ``j = 0, 1, ...``). For ``fmi2DoStep(t, h)``, with ``k`` samples taken so
+far, :meth:`SampleClock.plan` says:
+
+* ``bridge``: the instants passed by the previous step(s) (strictly between two communication
+  points), to be bridged now, before anything else; their ``y`` is interpolated linearly between
+  the communication points around them (:func:`interpolate`);
+* ``take``: whether ``t`` is a sample instant (within a relative ``1e-9`` of ``T``): the input ``y``
+  at ``t`` is then that sample's measurement and the new ``u`` is held from ``t`` on; a step that
+  starts between sample instants holds ``u`` (nothing is computed);
+* ``coarse``: how many sample periods the step spans when it ends on a later sample instant
+  (``h = n T`` from an instant, n >= 2), else 0.
+
+Refused (ValueError naming ``T``, ``h`` and what would work): a step that passes a sample instant
+and ends between two, and a step that does not start where the previous one ended. Any step that
+ends on or before the next sample instant is accepted, so any sequence of steps that reaches every
+instant works (``h = T / n`` for any whole ``n``, or variable steps), with the same samples as
+``h = T``: the results at the sample instants are the same bits.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+__all__ = ["SampleClock", "StepPlan", "SampledSlave", "interpolate", "REL_TOL"]
+
+REL_TOL = 1e-9        # a time within REL_TOL * T of a sample instant is on it
+_EPS = 2.0 ** -52
+
+
+@dataclass(frozen=True)
+class StepPlan:
+    """What one ``fmi2DoStep`` does (see the module docstring)."""
+
+    bridge: int          # sample instants passed by the previous step, bridged before anything else
+    take: bool           # a sample is taken at the step's start
+    coarse: int          # for a step ending on a later instant: the instants it passes + 1 (n of
+    #                      h = n T); 0 for a step ending on or before the next instant
+
+
+class SampleClock:
+    """Sample instants ``t0 + j T`` in the master's time.
+
+    Parameters
+    ----------
+    T : float  [s]   sample period (> 0)
+    t0 : float [s]   the master's start time (``fmi2SetupExperiment``)
+    """
+
+    def __init__(self, T: float, t0: float):
+        if not (math.isfinite(T) and T > 0):
+            raise ValueError(f"sample period T={T!r}: must be finite and > 0")
+        if not math.isfinite(t0):
+            raise ValueError(f"start time {t0!r}: must be finite")
+        self.T, self.t0 = float(T), float(t0)
+
+    def instant(self, j: int) -> float:
+        """The master's time of sample ``j``."""
+        return self.t0 + j * self.T
+
+    def _position(self, t: float) -> tuple[float, float]:
+        """``t`` in sample periods from ``t0``, and the tolerance of that position."""
+        tol = REL_TOL + 8.0 * _EPS * (abs(t) + abs(self.t0)) / self.T
+        return (t - self.t0) / self.T, tol
+
+    def plan(self, t: float, h: float, k: int, t_expected: float | None = None) -> StepPlan:
+        """The plan of ``fmi2DoStep(t, h)`` after ``k`` samples (module docstring).
+
+        ``t_expected`` is where the previous step ended (None: not checked).
+
+        Raises
+        ------
+        ValueError
+            The step is refused; the message names ``T``, ``h`` and what would work.
+        """
+        T = self.T
+        if not (math.isfinite(t) and math.isfinite(h) and h > 0):
+            raise ValueError(f"communication step t={t!r}, h={h!r}: must be finite, h > 0")
+        pos, tol = self._position(t)
+        if t_expected is not None and abs(t - t_expected) > tol * T:
+            raise ValueError(f"fmi2DoStep(t={t!r}) does not start where the previous step ended "
+                             f"(t={t_expected!r}); communication points must follow each other")
+        j = round(pos)
+        on_instant = abs(pos - j) <= tol
+        first = j if on_instant else math.ceil(pos)   # first instant at or after t
+        bridge = first - k
+        if bridge < 0:
+            raise ValueError(f"fmi2DoStep(t={t!r}) is before the last sample taken, at "
+                             f"t={self.instant(k - 1)!r} (sample period T={T!r})")
+        take = on_instant
+        nxt = first + 1 if take else first            # next instant not yet reached
+        end, tol_end = self._position(t + h)
+        if end <= nxt + tol_end:
+            return StepPlan(bridge, take, 0)
+        je = round(end)
+        if abs(end - je) <= tol_end:
+            return StepPlan(bridge, take, je - nxt + 1)
+        limit = self.instant(nxt) - t
+        raise ValueError(
+            f"communication step h={h!r} from t={t!r} passes the sample instant "
+            f"t={self.instant(nxt)!r} of the sample period T={T!r} and ends between sample "
+            f"instants: a step must end on or before the next sample instant (here h <= "
+            f"{limit:.9g}; h = T/n for a whole n, e.g. {T / 2!r}, or h = T) or on a later one "
+            f"(h = n T from a sample instant, open loop only: closed-loop control needs h <= T)")
+
+
+def interpolate(t_a: float, y_a: float, t_b: float, y_b: float, t: float) -> float:
+    """``y`` at ``t`` on the line through ``(t_a, y_a)`` and ``(t_b, y_b)`` (NaN if either is)."""
+    if t_b == t_a:
+        return y_b
+    w = (t - t_a) / (t_b - t_a)
+    return y_a + (y_b - y_a) * w
+
+
+class SampledSlave:
+    """What the project's sampled controller FMUs share (mixed into a ProjectSlave subclass).
+
+    The slave keeps ``start_time`` (from ``fmi2SetupExperiment``) and ``point`` (``(t, y, y_ref)`` of
+    the last communication point) in its ``state_attributes``, resets ``point`` to None in
+    ``initialize()``, and in ``advance(t, h)`` calls :meth:`_plan` first (before any other check, so
+    that a refused step says why) and :meth:`_take_samples` to advance its controller state.
+    """
+
+    start_time: float = 0.0
+    point: tuple | None = None
+    _clock: SampleClock | None = None
+    _warned_coarse: bool = False
+
+    def setup_experiment(self, start_time, stop_time=None, tolerance=None):
+        super().setup_experiment(start_time, stop_time, tolerance)
+        self.start_time = float(start_time)
+
+    def _plan(self, T: float, t: float, h: float, k: int) -> StepPlan:
+        clock = self._clock
+        if clock is None or clock.T != T or clock.t0 != self.start_time:
+            clock = self._clock = SampleClock(T, self.start_time)
+        return clock.plan(t, h, k, self.time)
+
+    def _take_samples(self, plan: StepPlan, state, t: float, y: float, y_ref, step, bridge, copy):
+        """Advance ``state`` by ``plan``; returns the new state (``state`` itself, advanced in place
+        by ``step``, when nothing is bridged; else a copy, so that a failure leaves ``state``).
+
+        ``step(state, y, y_ref, after_gap)`` takes a sample, ``bridge(state, y, y_ref)`` bridges
+        one with the interpolated values, ``copy(state)`` copies a state; both work in place and
+        leave the state as it was when they raise.
+        """
+        if plan.bridge:
+            work = copy(state)
+            t_a, y_a, r_a = self.point
+            for _ in range(plan.bridge):
+                t_j = self._clock.instant(work.k)
+                r_j = None if y_ref is None or r_a is None else interpolate(t_a, r_a, t, y_ref, t_j)
+                bridge(work, interpolate(t_a, y_a, t, y, t_j), r_j)
+            if plan.take:
+                step(work, y, y_ref, True)
+            state = work
+        elif plan.take:
+            step(state, y, y_ref, False)
+        self.point = (t, y, y_ref)
+        return state
+
+    def _warn_coarse(self, plan: StepPlan, h: float, T: float) -> None:
+        """Log once, at warning level, that a step of ``n T`` runs the controller open loop."""
+        if plan.coarse and not self._warned_coarse:
+            from pythonfmu.enums import Fmi2Status
+
+            self._warned_coarse = True
+            self.log(f"communication step h={h!r} is {plan.coarse} sample periods (T={T!r}): the "
+                     f"controller runs open loop -- it takes y at the communication points only, "
+                     f"interpolates it linearly over the {plan.coarse - 1} samples between them "
+                     f"(no identification there) and u is held over the whole step. Closed-loop "
+                     f"control needs h <= T (h = T/n, or variable steps reaching every sample "
+                     f"instant t0 + j T); measured with the default configuration, the loop "
+                     f"diverges within 1.4 s at h = 2 T", Fmi2Status.warning)
