@@ -34,6 +34,14 @@ def controller_fmu(fmus) -> Path:
     return fmus["controller"]
 
 
+@pytest.fixture(scope="session")
+def pid_fmu(fmus) -> Path:
+    """The PID baseline FMU, built next to the others (for tests common to both controllers)."""
+    from cosim.build import build_fmu
+
+    return build_fmu("pid", fmus["plant"].parent)
+
+
 @dataclass
 class Instance:
     """An FMPy co-simulation instance with its value references and captured log messages."""
@@ -77,12 +85,17 @@ def unzipped(fmus, tmp_path_factory):
 
 
 @pytest.fixture
-def instantiate(unzipped):
+def instantiate(unzipped, request, tmp_path_factory):
     """Factory: ``instantiate("plant", name="p1")`` -> an instantiated :class:`Instance`
-    (loggingOn, messages kept in ``Instance.logs``); freed at the end of the test."""
+    (loggingOn, messages kept in ``Instance.logs``); freed at the end of the test. ``"pid"``
+    builds the PID baseline FMU on first use (fixture ``pid_fmu``)."""
     created = []
 
     def make(which="plant", name="instance", logging_on=True) -> Instance:
+        if which not in unzipped:
+            path = request.getfixturevalue(f"{which}_fmu")
+            directory = extract(str(path), unzipdir=str(tmp_path_factory.mktemp(f"unzip_{which}")))
+            unzipped[which] = (directory, read_model_description(str(path)))
         directory, md = unzipped[which]
         logs: list = []
 
