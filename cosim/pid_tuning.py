@@ -86,7 +86,7 @@ def _setup(key: str, cfg, stop_time: float | None):
     from cosim.simulate import PLANTS, SCENARIOS
 
     sc = SCENARIOS[key]
-    params_cls, plant_step, _, n_x = PLANTS[sc.plant_model]
+    params_cls, plant_step, _, n_x, _ = PLANTS[sc.plant_model]
     stop = sc.stop_time if stop_time is None else stop_time
     n = cfg.n_commissioning + int(round(stop / cfg.T)) + 1
     return sc, params_cls().with_(**sc.plant), plant_step, n_x, n

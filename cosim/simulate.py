@@ -22,13 +22,15 @@ from fmu_src.core.stack import Controller
 from plant_model import dc_motor_arm as dc
 from plant_model import flexible_joint as fj
 from plant_model.normal_form import exact_model
+from plant_model.stepping import substeps_for
 
 __all__ = ["Scenario", "SCENARIOS", "PLANTS", "simulate", "write_run"]
 
-# plant name -> (parameter class, step function, exact normal-form model factory, number of states)
+# plant name -> (parameter class, step function, exact normal-form model factory, number of states,
+# RK4 sub-steps per 0.01 s as the plant FMU's default)
 PLANTS = {
-    "flexible_joint": (fj.FlexibleJointParams, fj.step, exact_model, 4),
-    "dc_motor_arm": (dc.DcMotorArmParams, dc.step, dc.exact_model, 3),
+    "flexible_joint": (fj.FlexibleJointParams, fj.step, exact_model, 4, 20),
+    "dc_motor_arm": (dc.DcMotorArmParams, dc.step, dc.exact_model, 3, 10),
 }
 
 
@@ -97,7 +99,7 @@ def simulate(scenario: Scenario | str, config: ControllerConfig | str = "default
     if isinstance(config, str):
         config = {"default": default_config, "paper": paper_config}[config]()
     stop = scenario.stop_time if stop_time is None else stop_time
-    params_cls, plant_step, exact_factory, n_x = PLANTS[scenario.plant_model]
+    params_cls, plant_step, exact_factory, n_x, per_10ms = PLANTS[scenario.plant_model]
     p = params_cls().with_(**scenario.plant)
     plant_now = [p]                  # the exact-model baseline knows the current plant
 
@@ -106,6 +108,7 @@ def simulate(scenario: Scenario | str, config: ControllerConfig | str = "default
     ctrl = Controller(config, model=exact_now if exact else None, use_kernel=use_kernel)
     state = ctrl.initial_state()
     T = config.T
+    substeps = substeps_for(T, per_10ms)     # as the plant FMU integrates a step of T
     n_comm = config.n_commissioning
     n = n_comm + int(round(stop / T)) + 1
     m = ctrl.m
@@ -158,7 +161,7 @@ def simulate(scenario: Scenario | str, config: ControllerConfig | str = "default
             k += 1
             break
         try:
-            x = plant_step(x, u, T, p)
+            x = plant_step(x, u, T, p, substeps)
         except ValueError as exc:
             status, message = "failed", f"plant at t={t:.2f} s: {exc}"
             k += 1

@@ -3,7 +3,7 @@
 A thin wrapper of :mod:`plant_model.dc_motor_arm`: ``fmi2DoStep(t, h)`` advances the state over
 ``[t, t + h]`` with the armature voltage ``u`` held (zero-order hold), by classical RK4 sub-steps of
 the pure model's :func:`~plant_model.dc_motor_arm.step`: ``substeps`` per 0.01 s, at
-least one per step (plant_model.plant_slave.substeps_for), so any communication step is integrated
+least one per step (plant_model.stepping.substeps_for), so any communication step is integrated
 with sub-steps of at most 0.01 s / ``substeps``, and a step of 0.01 s / j gives the states of the
 0.01 s step at its multiples, bit for bit.
 

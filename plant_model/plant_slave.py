@@ -3,7 +3,7 @@
 A plant slave names its parameter dataclass, the names of its parameters, which of them are tunable
 and its integrator ``step(x, u, h, params, substeps)``; it registers its own variables. Any
 communication step ``h`` is integrated with sub-steps of bounded size: the parameter ``substeps``
-counts RK4 sub-steps per 0.01 s (:func:`substeps_for`). Its derived
+counts RK4 sub-steps per 0.01 s (:func:`plant_model.stepping.substeps_for`). Its derived
 outputs may cache on ``self._cache``, which is cleared whenever the state or parameters may change.
 
 Each name of ``parameter_names`` is a :class:`_Parameter` attribute of the class: a plain value whose
@@ -20,38 +20,9 @@ import numpy as np
 
 from fmu_src.fmi_support import ProjectSlave
 
-__all__ = ["PlantSlave", "SUBSTEP_PERIOD", "substeps_for"]
+from .stepping import substeps_for
 
-SUBSTEP_PERIOD = 0.01     # [s] the parameter ``substeps`` counts RK4 sub-steps per this much time
-_MAX_SUBSTEPS = 2**31 - 1
-
-
-def substeps_for(h: float, substeps: int) -> int:
-    """RK4 sub-steps for a communication step ``h``: ``substeps`` per 0.01 s, at least one.
-
-    ``n = h substeps / 0.01 s``, rounded up unless it is a whole number to a relative 1e-9, so
-    every sub-step ``h / n`` is at most ``0.01 s / substeps``: any communication step is integrated
-    with sub-steps of bounded size. At ``h = 0.01`` s it is ``substeps`` (the sub-step
-    ``h / substeps`` of before); at ``h = 0.01 / j`` the sub-steps are those of the 0.01 s step, so
-    the states at multiples of 0.01 s are the same bits.
-
-    Raises
-    ------
-    ValueError
-        When ``h`` would need more than 2^31 - 1 sub-steps.
-    """
-    n = h * substeps / SUBSTEP_PERIOD
-    r = round(n)
-    if r >= 1 and abs(n - r) <= 1e-9 * r:
-        count = int(r)
-    else:
-        count = max(1, math.ceil(n))
-    if count > _MAX_SUBSTEPS:
-        raise ValueError(f"communication step h={h!r}: needs {count} RK4 sub-steps of at most "
-                         f"{SUBSTEP_PERIOD / substeps!r} s (substeps={substeps} per 0.01 s); "
-                         f"at most {_MAX_SUBSTEPS} are possible")
-    return count
-
+__all__ = ["PlantSlave"]
 
 class _Parameter:
     """Class attribute holding one plant parameter per instance; assigning it sets ``_params_dirty``.

@@ -28,10 +28,42 @@ from .errors import ConfigError, check
 from .rls import FORGETTING
 from .structure import Identified, Known, PlantStructure
 
-__all__ = ["ControllerConfig", "default_config", "paper_config", "flexible_joint_physical",
-           "DEFAULT_CONFIG_FILE"]
+__all__ = ["ControllerConfig", "PerSample", "default_config", "paper_config",
+           "flexible_joint_physical", "DEFAULT_CONFIG_FILE", "T_REF"]
 
 _VECTORS = ("L", "c", "mu", "Gamma", "sigma", "g_U")
+
+# The sample period the per-sample design parameters are given for: forgetting factors (lam,
+# track_lam), RLS covariance levels (P0, p_min, p_max, track_*, change_P0), sample counts
+# (max_missing, id_recover) and the observer's RK4 sub-steps. At another period T they are
+# re-discretised so that the continuous-time design is the same (ControllerConfig.per_sample).
+T_REF = 0.01
+
+
+@dataclass(frozen=True)
+class PerSample:
+    """The per-sample values of the design parameters given for ``T_REF``, at the period ``T``.
+
+    Forgetting ``lam^(T / T_REF)`` (the same memory in seconds); covariance levels times
+    ``T / T_REF`` (P is the gain per sample: information accumulates ``T_REF / T`` times faster
+    per second, so the same adaptation rate per second needs a proportionally smaller P; the
+    bounds on its eigenvalues follow); sample counts times ``T_REF / T``, rounded up (the same time);
+    observer sub-steps ``observer_substeps`` per ``T_REF``, at least one per sample (RK4 steps of
+    at most ``T_REF / observer_substeps``). At ``T = T_REF`` every value is the parameter itself.
+    """
+
+    lam: float
+    track_lam: float
+    P0: float
+    p_min: float
+    p_max: float
+    track_P0: float
+    track_p_min: float
+    track_p_max: float
+    change_P0: float
+    max_missing: int
+    id_recover: int
+    observer_substeps: int
 
 
 @dataclass(frozen=True)
@@ -143,8 +175,8 @@ class ControllerConfig:
               "must be an integer >= 0")
         for name in ("commissioning_time", "settle_time"):
             check(math.isfinite(getattr(self, name)), name, getattr(self, name), "must be finite")
-        check(isinstance(self.observer_substeps, int), "observer_substeps", self.observer_substeps,
-              "must be an integer")
+        check(isinstance(self.observer_substeps, int) and self.observer_substeps >= 1,
+              "observer_substeps", self.observer_substeps, "must be an integer >= 1")
         for name in ("max_missing", "id_recover"):
             v = getattr(self, name)
             check(isinstance(v, int) and not isinstance(v, bool) and v >= 0, name, v,
@@ -167,6 +199,21 @@ class ControllerConfig:
             if name != "L":
                 check(len(getattr(self, name)) == m, name, getattr(self, name),
                       f"needs one value per step (m={m})")
+        self._check_sample_period()
+
+    def _check_sample_period(self) -> None:
+        """Periods the sampled design cannot work at (docs/design.md, "Sample period")."""
+        if not (math.isfinite(self.eta) and self.eta > 0):
+            return                                  # the observer refuses eta itself, by name
+        check(self.T <= self.eta * (1.0 + 1e-9), "T", self.T,
+              f"the sample period must not exceed the observer's time constant eta={self.eta} "
+              f"(the high-gain observer (12) sampled slower than its poles at -1/eta: measured, "
+              f"the loop diverges at T = 1.6 eta and 2 eta); use T <= {self.eta} or raise eta")
+        c_max = max((c for c in self.c if math.isfinite(c)), default=0.0)
+        check(c_max * self.T < 1.0, "T", self.T,
+              f"c_i T must stay below 1 (c up to {c_max}: the backstepping gains sampled at T; "
+              f"measured, c T = 1.0 diverges, 0.8 tracks); use T < {1.0 / c_max:g} s or lower c"
+              if c_max > 0 else "")
 
     def _check_change_detection(self) -> None:
         check(math.isfinite(self.change_threshold) and self.change_threshold >= 0,
@@ -192,6 +239,25 @@ class ControllerConfig:
     @property
     def n_commissioning(self) -> int:
         return int(round(self.commissioning_time / self.T))
+
+    @functools.cached_property
+    def per_sample(self) -> PerSample:
+        """The per-sample design parameters at this ``T`` (:class:`PerSample`)."""
+        q = self.T / T_REF
+        if q == 1.0:   # the parameters themselves: the same bits as before re-discretisation
+            return PerSample(self.lam, self.track_lam, self.P0, self.p_min, self.p_max,
+                             self.track_P0, self.track_p_min, self.track_p_max, self.change_P0,
+                             self.max_missing, self.id_recover, self.observer_substeps)
+
+        def count(n: int) -> int:
+            return int(math.ceil(n / q - 1e-9))
+        return PerSample(
+            lam=self.lam ** q, track_lam=self.track_lam ** q, P0=self.P0 * q,
+            p_min=self.p_min * q, p_max=self.p_max * q, track_P0=self.track_P0 * q,
+            track_p_min=self.track_p_min * q, track_p_max=self.track_p_max * q,
+            change_P0=self.change_P0 * q, max_missing=count(self.max_missing),
+            id_recover=count(self.id_recover),
+            observer_substeps=max(1, int(math.ceil(self.observer_substeps * q - 1e-9))))
 
     def parameters(self) -> dict:
         """Flat ``{name: value}`` of every scalar design parameter (FMU variable names)."""

@@ -191,7 +191,7 @@ class FastStep:
         s = cfg.structure
         f, g = s.f[m - 1], s.g[m - 1]
         ints = dict(
-            m=m, n=ctrl.observer.n, nsub=cfg.observer_substeps, n_comm=ctrl.n_comm,
+            m=m, n=ctrl.observer.n, nsub=ctrl.per_sample.observer_substeps, n_comm=ctrl.n_comm,
             n_excite=ctrl.n_excite, n_params=mdl.n_params, nf=mdl.nf,
             n_act=mdl.n_params if act is None else len(act), n_ref=cfg.ref_order,
             n_w=ctrl.n_w, identify=int(cfg.identify), filter=int(ctrl.C is not None),
@@ -204,9 +204,10 @@ class FastStep:
             f_identified=int(mdl.f_net is not None), g_identified=int(mdl.g_net is not None),
             has_active=int(act is not None))
         det = ctrl.detector
+        ps = ctrl.per_sample          # the per-sample design parameters at cfg.T
         dbl = dict(
-            T=cfg.T, lam=cfg.lam, p_min=cfg.p_min, p_max=cfg.p_max, track_lam=cfg.track_lam,
-            track_p_min=cfg.track_p_min, track_p_max=cfg.track_p_max,
+            T=cfg.T, lam=ps.lam, p_min=ps.p_min, p_max=ps.p_max, track_lam=ps.track_lam,
+            track_p_min=ps.track_p_min, track_p_max=ps.track_p_max,
             threshold=det.threshold if det else 0.0, floor=det.floor if det else 0.0,
             a_det=det.a if det else 0.0, ref_gain=ctrl.reference.gain,
             mu=bs.gains.mu[m - 1], Gamma=bs.gains.Gamma[m - 1], sigma=bs.gains.sigma[m - 1],

@@ -26,7 +26,7 @@ from typing import Callable
 import numpy as np
 
 from .backstepping import Backstepping, BacksteppingGains
-from .configs import ControllerConfig
+from .configs import T_REF, ControllerConfig
 from .errors import ConfigError, ControllerError, check
 from .excitation import Excitation
 from .identifier import (ChangeDetector, EquationModel, chain_map, equation_models,
@@ -179,7 +179,8 @@ class Controller:
         if s.is_known_chain():
             C = chain_map(s)
             jac = np.linalg.inv(C[:m, :m])
-        self.observer = Observer(m, cfg.eta, cfg.L, cfg.extended, cfg.observer_substeps, jac,
+        ps = self.per_sample = cfg.per_sample        # the design re-discretised for cfg.T
+        self.observer = Observer(m, cfg.eta, cfg.L, cfg.extended, ps.observer_substeps, jac,
                                  as_printed=cfg.as_printed)
         # sigma_hat enters x_hat' through J^(-1) B: its effect on the last equation
         self.sigma_gain = 0.0
@@ -242,9 +243,10 @@ class Controller:
         P = []
         for mdl, act in zip(self.models, self.active):
             if tracking_from_start and act is not None:
-                P.append(cfg.track_P0 * np.eye(len(act)))
+                P.append(self.per_sample.track_P0 * np.eye(len(act)))
             else:
-                P.append((cfg.track_P0 if tracking_from_start else cfg.P0) * np.eye(mdl.n_params))
+                ps = self.per_sample
+                P.append((ps.track_P0 if tracking_from_start else ps.P0) * np.eye(mdl.n_params))
         return ControllerState(
             k=0, xe=np.zeros(self.observer.n), theta=[mdl.theta0.copy() for mdl in self.models],
             P=P, wy=np.zeros(n_svf), wu=np.zeros(n_svf), wr=np.zeros(cfg.ref_order),
@@ -322,10 +324,10 @@ class Controller:
         if math.isnan(y):
             if state.k == 0:
                 raise ControllerError("the first measurement y is missing (NaN): nothing to start from")
-            if state.missing >= self.config.max_missing:
+            if state.missing >= self.per_sample.max_missing:
                 raise ControllerError(
                     f"measurement y missing (NaN) for {state.missing + 1} consecutive samples at "
-                    f"t={self.time(state):.4f} s (max_missing={self.config.max_missing})")
+                    f"t={self.time(state):.4f} s ({self._max_missing_text()})")
         fast = self.fast
         if fast is not None and y == y and (y != state.y_raw or after_gap) and state.k > 0:
             t_idx = state.k - self.n_comm
@@ -384,10 +386,10 @@ class Controller:
             self._freeze_check(work, y)
             if work.sensor_ok == 0.0 and work.frozen > 0:
                 missing = True                # a stuck sensor's samples are not measurements
-                if work.missing >= cfg.max_missing:
+                if work.missing >= self.per_sample.max_missing:
                     raise ControllerError(
                         f"measurement y stuck at {y!r} and bridged for {work.missing} samples at "
-                        f"t={self.time(work):.4f} s (max_missing={cfg.max_missing})")
+                        f"t={self.time(work):.4f} s ({self._max_missing_text()})")
         if work.k == 0:
             self._start(work, y)
         else:
@@ -398,7 +400,7 @@ class Controller:
                 # A bridged one (scheduled, see bridge()) pauses it for this sample only.
                 if not bridged:
                     work.missing += 1
-                    work.id_quiet = cfg.id_recover
+                    work.id_quiet = self.per_sample.id_recover
                 self._advance_observer(work, work.y_prev, u_prev, F, grad_F1, open_loop=True)
                 y = float(work.xe[0])
                 if self.C is not None:
@@ -483,13 +485,20 @@ class Controller:
         if self.kernel is not None:
             theta = work.theta[0] if self._observer_uses_model(work) else self.theta_prior[0]
             rc = self.kernel.observer_advance(theta, work.xe, work.y_prev, y, u_prev, T,
-                                              cfg.observer_substeps, open_loop)
+                                              self.per_sample.observer_substeps, open_loop)
             if rc:
                 raise ControllerError(f"observer state became non-finite: {work.xe!r}"
                                       if rc == 2 else "ANFIS firing strengths vanish "
                                       f"(x_hat={work.xe!r} far outside the premise range)")
         else:
             self.observer.advance(work.xe, work.y_prev, y, u_prev, T, F, grad_F1, open_loop)
+
+    def _max_missing_text(self) -> str:
+        cfg = self.config
+        if self.per_sample.max_missing == cfg.max_missing:
+            return f"max_missing={cfg.max_missing}"
+        return (f"max_missing={cfg.max_missing} per {T_REF} s, "
+                f"{self.per_sample.max_missing} samples at T={cfg.T}")
 
     def _freeze_check(self, s: ControllerState, y: float) -> None:
         """Before anything learns from ``y``: count repeats of the same value.
@@ -545,7 +554,7 @@ class Controller:
         s.id_level, s.k_change = math.nan, -1
         for j, (mdl, act) in enumerate(zip(self.models, self.active)):
             n = mdl.n_params if act is None else len(act)
-            s.P[j] = cfg.track_P0 * np.eye(n)
+            s.P[j] = self.per_sample.track_P0 * np.eye(n)
 
     def _advance_identified_system(self, s: ControllerState, u: float, F) -> None:
         """RK4 of the identified system (4), ``xi' = F_hat(xi, u)``, over one sample."""
@@ -555,12 +564,13 @@ class Controller:
         if self.kernel is not None:
             xi = xi.copy()
             rc = self.kernel.model_advance(s.theta[0], xi, u, self.config.T,
-                                           self.config.observer_substeps)
+                                           self.per_sample.observer_substeps)
             s.xi = xi if rc == 0 and np.all(np.abs(xi) < 1e6) else np.full(self.m, np.nan)
             return
-        dt = self.config.T / self.config.observer_substeps
+        nsub = self.per_sample.observer_substeps
+        dt = self.config.T / nsub
         try:
-            for _ in range(self.config.observer_substeps):
+            for _ in range(nsub):
                 k1 = F(xi, u)
                 k2 = F(xi + 0.5 * dt * k1, u)
                 k3 = F(xi + 0.5 * dt * k2, u)
@@ -583,8 +593,10 @@ class Controller:
     def _rls_args(self, s: ControllerState, j: int):
         cfg = self.config
         if s.phase == PHASE_COMMISSIONING:
-            return cfg.lam, cfg.p_min, cfg.p_max, None, "exponential"
-        return cfg.track_lam, cfg.track_p_min, cfg.track_p_max, self.active[j], cfg.track_forgetting
+            ps = self.per_sample
+            return ps.lam, ps.p_min, ps.p_max, None, "exponential"
+        ps = self.per_sample
+        return ps.track_lam, ps.track_p_min, ps.track_p_max, self.active[j], cfg.track_forgetting
 
     def _rls_filter(self, s: ControllerState, y: float) -> None:
         m = self.m
@@ -645,7 +657,7 @@ class Controller:
             if cfg.change_fallback:
                 for t, ref in zip(s.theta, s.theta_ref):
                     t[:] = ref
-            s.P[0] = cfg.change_P0 * np.eye(len(self.restart_active))
+            s.P[0] = self.per_sample.change_P0 * np.eye(len(self.restart_active))
             s.nu[:] = 0.0
             s.nu_scale = ms
         if s.k_change < 0:
@@ -658,7 +670,8 @@ class Controller:
             return False
         basis = s.nu_scale * filter_transient_basis(cfg.svf_lambda, n_svf, (since + 1) * cfg.T)
         aug = np.concatenate([theta, s.nu])
-        rls_update(aug, s.P[0], np.concatenate([phi, basis]), target, cfg.track_lam, 0.0, np.inf,
+        rls_update(aug, s.P[0], np.concatenate([phi, basis]), target, self.per_sample.track_lam,
+                   0.0, np.inf,
                    self.restart_lower, self.restart_upper, self.restart_active, cfg.rls_normalize,
                    cfg.track_forgetting)
         theta[:] = aug[:len(theta)]

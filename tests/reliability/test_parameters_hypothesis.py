@@ -253,6 +253,14 @@ def valid_set(draw) -> dict:
         out["settle_time"] = draw(st.floats(0.0, out["commissioning_time"]))
         if n_comm == 0 and draw(st.booleans()):
             out["identify"] = False
+    # the sample period against the observer's time constant and the backstepping gains
+    # (T <= eta, c_i T < 1)
+    if "eta" in out or "T" in out:
+        out["eta"] = max(out.get("eta", D["eta"]), T)
+    for i in range(1, 5):
+        name = f"c[{i}]"
+        if out.get(name, D[name]) * T >= 1.0:
+            out[name] = draw(st.floats(1e-3, 0.99 / T))
     for lo, hi in (("p_min", "p_max"), ("track_p_min", "track_p_max")):
         if lo in out or hi in out:
             out[lo] = draw(st.floats(0.0, 1e3))
