@@ -196,3 +196,41 @@ def test_fmpy_simulate_with_no_options_runs_to_the_stop_time(controller_fmu, pid
     np.testing.assert_allclose(np.diff(rows["time"]), [0.16] * 687 + [0.08], rtol=0, atol=1e-9)
     assert np.all(np.isfinite(rows["u"])) and np.all(rows["tracking_start"] == 10.0)
     assert rows["phase"][-1] == 1
+
+
+# ------------------------------------------------------------------------------ the sample period
+def test_a_sample_period_of_5_ms_equals_the_in_process_simulation(instantiate):
+    """Parameter T = 0.005 s, stepped at h = 0.005 s with the plant FMU (which integrates 10
+    sub-steps, as the in-process simulator does): u and y equal cosim.simulate's bit for bit,
+    through commissioning into tracking."""
+    from cosim.simulate import simulate
+
+    values = {**SHORT, "T": 0.005}
+    ref = simulate("b", default_config().with_parameters(values), stop_time=1.0)
+    assert ref["status"] == "ok"
+    ctrl, plant = instantiate("controller", name="c5ms"), instantiate("plant", name="p5ms")
+    _init(ctrl, values, -2.0)
+    _init(plant, {}, -2.0)
+    us, ys = [], []
+    for k in range(len(ref["u"])):
+        t = -2.0 + k * 0.005
+        y = plant.get("y")[0]
+        ctrl.set(y=y)
+        ctrl.fmu.doStep(t, 0.005)
+        us.append(ctrl.get("u")[0])
+        ys.append(y)
+        plant.set(u=us[-1])
+        plant.fmu.doStep(t, 0.005)
+    np.testing.assert_array_equal(us, ref["u"])
+    np.testing.assert_array_equal(ys, ref["y"])
+
+
+def test_a_sample_period_that_cannot_work_is_refused_at_initialization(instantiate):
+    inst = instantiate("controller", name="T20ms")
+    inst.fmu.setupExperiment(startTime=0.0)
+    inst.fmu.enterInitializationMode()
+    inst.fmu.setReal([inst.vr["T"]], [0.02])
+    with pytest.raises(FMICallException):
+        inst.fmu.exitInitializationMode()
+    text = inst.messages(FMI2_ERROR)
+    assert "T=0.02" in text and "eta=0.01" in text, text
