@@ -197,7 +197,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             raise UsageError("the libcosim engine steps Jacobi-style; use --algorithm jacobi "
                              "(or the fmpy engine)")
         algorithm = "jacobi"
-    sc = with_overrides(sc, sets, stop_time=args.stop_time, algorithm=algorithm)
+    sc = with_overrides(sc, sets, stop_time=args.stop_time, algorithm=algorithm, step=args.step)
     plan = bind(sc)
     from .master import run
 
@@ -380,6 +380,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--set", action="append", metavar="INSTANCE.VAR=VALUE",
                    help="override a start value (repeatable)")
     r.add_argument("--stop-time", type=float, default=None, metavar="T")
+    r.add_argument("--step", type=float, default=None, metavar="H",
+                   help="communication step (default: the scenario's); a sampled controller "
+                        "in a loop needs H = T/n of its sample period T (e.g. --step 0.001 "
+                        "with T = 0.01, or --set controller.T=0.001 --step 0.001)")
     r.add_argument("--quiet", action="store_true", help="no progress bar, no report on success")
     r.add_argument("--no-figures", action="store_true", help="do not call cosim.figures")
     r.set_defaults(execute=cmd_run)

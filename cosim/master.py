@@ -832,7 +832,8 @@ def summarise(plan: Plan, recorder: Any, outcome: RunOutcome, engine: str,
     """The content of ``summary.json``.
 
     ``metrics`` are :func:`cosim.metrics.tracking_metrics` of the columns named in the scenario's
-    ``[metrics]`` (e = y - y_d) from ``metrics.from_time`` on; ``wall_time_s`` is the wall-clock
+    ``[metrics]`` (e = y - y_d) from ``metrics.from_time`` on, at the sample instants of a sampled
+    controller stepped at h = T/n (every n-th row, :attr:`Plan.rows_per_sample`); ``wall_time_s`` is the wall-clock
     time of the engine (loading, initialisation, stepping, recording); ``real_time_factor`` is
     simulated seconds per wall-clock second (> 1: faster than real time).
     """
@@ -842,6 +843,11 @@ def summarise(plan: Plan, recorder: Any, outcome: RunOutcome, engine: str,
     ms = sc.metrics
     t = recorder.column("time")
     y, yd, u = recorder.column(ms.y), recorder.column(ms.y_d), recorder.column(ms.u)
+    n = plan.rows_per_sample
+    if n > 1 and t is not None:
+        # a sampled controller stepped at h = T/n: its y_d (and u) are those of its last sample,
+        # so e = y - y_d pairs values of the same sample at the sample instants, every n-th row
+        t, y, yd, u = (None if a is None else a[::n] for a in (t, y, yd, u))
     t_end = sc.stop_time if outcome.status == "ok" else (
         (t[-1] + sc.step) if t is not None and t.size else None)
     applied = [ev for ev in plan.events if ev.k <= outcome.steps_completed]

@@ -582,8 +582,10 @@ def parse_set(text: str) -> tuple[tuple[str, str], Any]:
 
 
 def with_overrides(sc: Scenario, sets: list[tuple[tuple[str, str], Any]] = (),
-                   stop_time: float | None = None, algorithm: str | None = None) -> Scenario:
-    """A copy of ``sc`` with extra start values (later ones win), another stop time or algorithm."""
+                   stop_time: float | None = None, algorithm: str | None = None,
+                   step: float | None = None) -> Scenario:
+    """A copy of ``sc`` with extra start values (later ones win), another stop time, algorithm or
+    communication step."""
     names = [f.name for f in sc.fmus]
     start = dict(sc.start)
     for target, value in sets:
@@ -592,11 +594,18 @@ def with_overrides(sc: Scenario, sets: list[tuple[tuple[str, str], Any]] = (),
                                 f"(instances: {', '.join(names)})")
         start[target] = value
     changes: dict[str, Any] = {"start": tuple(start.items())}
+    if step is not None:
+        if not (math.isfinite(step) and step > 0):
+            raise ScenarioError(f"--step must be finite and > 0, got {step!r}")
+        changes["step"] = float(step)
     if stop_time is not None:
         if not math.isfinite(stop_time):
             raise ScenarioError(f"--stop-time must be finite, got {stop_time!r}")
-        _check_grid("--stop-time", sc.start_time, float(stop_time), sc.step)
         changes["stop_time"] = float(stop_time)
+    if step is not None or stop_time is not None:
+        what = "--stop-time" if step is None else "--step"
+        _check_grid(what, sc.start_time, changes.get("stop_time", sc.stop_time),
+                    changes.get("step", sc.step))
     if algorithm is not None:
         if algorithm not in ALGORITHMS:
             raise ScenarioError(f"unknown algorithm {algorithm!r}")
@@ -662,6 +671,9 @@ class Plan:
     events: tuple[ScheduledEvent, ...]
     record: tuple[tuple[str, VarRef], ...]
     notes: tuple[str, ...] = field(default=())
+    # samples per communication step of the looped sampled controller (h = T/n: n; else 1): the
+    # summary's metrics pair y and y_d at its sample instants, every n-th row
+    rows_per_sample: int = 1
 
     @property
     def columns(self) -> list[str]:
@@ -851,6 +863,46 @@ def gauss_seidel_order(names: list[str], edges: list[tuple[str, str]]) -> list[s
     return order
 
 
+def _check_sampled_controllers(ctx, sc, models, by_name, start, conns) -> int:
+    """Refuse a communication step a sampled controller in a loop cannot be stepped with; return
+    the communication steps per sample period (``T / h``, 1 without such a controller).
+
+    A sampled controller (an FMU with a fixed parameter ``T`` [s] and an output
+    ``tracking_start``: the project's controllers, fmu_src/sampling.py) takes samples at the
+    instants ``start_time + j T``. A fixed step must reach each of them, ``h = T / n``; a step that
+    does not divide ``T`` is refused by the FMU at the first step passing an instant, and a step of
+    ``n T`` runs it open loop (y interpolated, u held; it warns), which in a feedback loop diverges
+    (docs/fmu-hosting.md). Both are refused here, before anything runs.
+    """
+    looped = {a.instance for a, _ in conns} & {b.instance for _, b in conns}
+    rows_per_sample = 1
+    for inst in sorted(looped):
+        vars_ = by_name[inst]
+        v = vars_.get("T")
+        if (v is None or "tracking_start" not in vars_ or v.causality != "parameter"
+                or v.type != "Real"):
+            continue
+        T = next((float(val) for r, val in start if r.instance == inst and r.name == "T"),
+                 float(v.start))
+        h = sc.step
+        n = T / h
+        if abs(n - round(n)) <= 1e-9 * max(n, 1.0) and round(n) >= 1:
+            rows_per_sample = max(rows_per_sample, int(round(n)))
+            continue
+        if h > T:
+            raise ScenarioError(
+                f"{ctx}: step h={h:g} s is longer than the sample period T={T:g} s of "
+                f"'{inst}' ({models[inst].path.name}), which is in a feedback loop: closed-loop "
+                f"control needs h <= T, with h = T/n (e.g. {T:g}, {T / 2:g}, {T / 10:g}); at h = "
+                f"n T the controller runs open loop (y interpolated between communication "
+                f"points, u held) and the loop diverges (docs/fmu-hosting.md)")
+        raise ScenarioError(
+            f"{ctx}: step h={h:g} s does not divide the sample period T={T:g} s of '{inst}' "
+            f"({models[inst].path.name}): a fixed step must reach every sample instant, h = T/n "
+            f"(e.g. {T / 2:g}, {T / 5:g}, {T / 10:g})")
+    return rows_per_sample
+
+
 def bind(sc: Scenario, algorithm: str | None = None) -> Plan:
     """Resolve ``sc`` against its FMUs' model descriptions (see the module docstring)."""
     ctx = sc.source.name if sc.source is not None else sc.name
@@ -960,6 +1012,8 @@ def bind(sc: Scenario, algorithm: str | None = None) -> Plan:
         raise ScenarioError(f"{ctx}: column name {bad!r} contains '\"' or ','; rename it in "
                             "record.columns")
 
+    rows_per_sample = _check_sampled_controllers(ctx, sc, models, by_name, start, conns)
+
     # Gauss-Seidel order
     names = [f.name for f in sc.fmus]
     notes = []
@@ -977,4 +1031,4 @@ def bind(sc: Scenario, algorithm: str | None = None) -> Plan:
 
     return Plan(scenario=sc, algorithm=algorithm, models=models, order=tuple(order),
                 connections=tuple(conns), start=tuple(start), events=tuple(events),
-                record=tuple(record), notes=tuple(notes))
+                record=tuple(record), notes=tuple(notes), rows_per_sample=rows_per_sample)

@@ -13,6 +13,8 @@ Schema (every key optional unless marked)::
     scenario  = "paper-100s"     # (required) a name from cosim/scenarios/ or a path to a .toml
                                  # (relative to the study file)
     stop_time = 40.0             # [s] overrides the scenario's stop time
+    step      = 0.001            # [s] overrides the scenario's communication step (a sampled
+                                 # controller in the loop needs step = T/n of its period T)
     engine    = "fmpy"           # or "libcosim" (Jacobi)
     timeout   = 3600.0           # [s] wall-clock limit of one run
     metric    = "rms_e"          # the summary metric of study.json's worst case and the figures
@@ -200,6 +202,7 @@ class Study:
     draws: tuple[Draw, ...]
     divergence: Divergence = field(default_factory=Divergence)
     faults: tuple[dict, ...] = ()  # [[faults]] tables added to the base scenario's
+    step: float | None = None      # overrides the base scenario's communication step
 
     @property
     def varied(self) -> tuple[str, ...]:
@@ -232,7 +235,7 @@ class RunSpec:
         return dict(self.values)
 
 
-_TOP = {"description", "scenario", "stop_time", "engine", "timeout", "metric", "faults", "set",
+_TOP = {"description", "scenario", "stop_time", "step", "engine", "timeout", "metric", "faults", "set",
         "grid",
         "random", "divergence"}
 _DRAW_KINDS = ("rel", "uniform", "normal", "loguniform", "integers", "choice", "seed")
@@ -450,6 +453,11 @@ def parse_study(data: dict, name: str = "study", source: Path | None = None) -> 
     stop_time = None
     if "stop_time" in data:
         stop_time = _num(ctx, "stop_time", data["stop_time"])
+    step = None
+    if "step" in data:
+        step = _num(ctx, "step", data["step"])
+        if step <= 0:
+            raise StudyError(f"{ctx}: 'step' must be > 0, got {step!r}")
     engine = data.get("engine", "fmpy")
     if engine not in ENGINES:
         raise StudyError(f"{ctx}: 'engine' must be one of {', '.join(ENGINES)}, got {engine!r}")
@@ -519,7 +527,7 @@ def parse_study(data: dict, name: str = "study", source: Path | None = None) -> 
     return Study(name=name, source=source, description=description, scenario=scenario,
                  stop_time=stop_time, engine=engine, timeout=timeout, metric=metric,
                  fixed=tuple(fixed), grid=tuple(grid), samples=samples, seed=seed,
-                 draws=tuple(draws), divergence=divergence, faults=tuple(faults))
+                 draws=tuple(draws), divergence=divergence, faults=tuple(faults), step=step)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -685,6 +693,7 @@ def aggregate(study: Study, runs: Sequence[RunSpec], records: Mapping[str, Mappi
         "study_file": str(study.source) if study.source else None,
         "scenario": str(study.scenario),
         "stop_time": study.stop_time,
+        "step": study.step,
         "engine": study.engine,
         "varied": [{"name": a.name, "kind": "grid", "relative": a.relative,
                     "values": list(a.values)} for a in study.grid]
@@ -1217,7 +1226,10 @@ def base_scenario(study: Study, root: Path | None = None,
                              "(faults[0] is the first; add [[faults]] to the study)")
     st = stop_time if stop_time is not None else study.stop_time
     algorithm = "jacobi" if study.engine == "libcosim" else None
-    base = with_overrides(base, stop_time=st, algorithm=algorithm)
+    try:
+        base = with_overrides(base, stop_time=st, algorithm=algorithm, step=study.step)
+    except ScenarioError as exc:
+        raise StudyError(f"{study.name}: {exc}") from None
     for f in base.fmus:  # one-line errors for missing or broken files, before any Dask
         read_model(f.path, f.name)
     return base
@@ -1248,6 +1260,7 @@ def prepare(study: Study, base: Scenario) -> Prepared:
         "fixed": [[n, v] for n, v in study.fixed],
         "divergence": [study.divergence.max_abs_e, study.divergence.max_abs_y],
         "faults": [_plain(dataclasses.asdict(f)) for f in base.faults],
+        **({"step": study.step} if study.step is not None else {}),
         "fmus": fmu_sha,
     }
     prep.fingerprint = _sha256_bytes(_canonical(ident).encode())[:16]
