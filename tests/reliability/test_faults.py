@@ -6,7 +6,7 @@ import pytest
 from cosim import metrics
 from cosim.master import run
 from cosim.recorder import read_result
-from cosim.scenario import bind, load_scenario
+from cosim.scenario import ScenarioError, bind, load_scenario
 
 pytestmark = pytest.mark.slow
 
@@ -79,27 +79,50 @@ def test_plant_changes_beyond_the_paper(project_root, tmp_path, name, rms_max):
         assert rec is not None and rec <= 1.0
 
 
-@pytest.mark.parametrize("h", ["0.005", "0.02", "0.05"])
-def test_a_master_step_other_than_the_sample_period_is_refused(project_root, tmp_path, h):
-    """The design is tied to its sample period (re-discretised at 0.02 s it diverges, measured):
-    the first doStep is refused with the reason, nothing is recorded as if it had worked."""
-    outcome, r, t, e, u = _run(project_root, tmp_path, f"step-{h}")
-    assert outcome.status == "error"
-    assert f"h={h}" in outcome.message and "must equal the sample period T=0.01" in outcome.message
-    assert len(r) == 0
+def test_finer_master_steps_track_with_the_samples_of_the_sample_period(project_root, tmp_path):
+    """h = 0.005 s = T/2 (`step-0.005`): the controller samples at its instants and holds u
+    between; the rows there equal paper-payload's (h = T) bit for bit, and so do the summary's
+    metrics (taken at the sample instants)."""
+    from cosim.master import run as run_dir
+
+    ref_dir, fine_dir = tmp_path / "ref", tmp_path / "fine"
+    _, ref = run_dir(bind(load_scenario("paper-payload", root=project_root)), ref_dir)
+    outcome, fine = run_dir(bind(load_scenario("faults/step-0.005", root=project_root)), fine_dir)
+    assert outcome.status == "ok", outcome.message
+    a, b = read_result(ref_dir), read_result(fine_dir)
+    assert len(b) == 2 * len(a)
+    for name in a.dtype.names:
+        np.testing.assert_array_equal(b[name][::2], a[name], err_msg=name)
+    assert fine["metrics"] == ref["metrics"]
+    assert fine["metrics"]["rms_e"] <= 0.005
 
 
-def test_fmpy_simulate_without_output_interval_stops_at_the_first_step(project_root, tmp_path):
-    """FMPy coarsens the step when --output-interval is unset (0.01 -> 0.02 s here): the
-    controller refuses that step (fmi2Discard) instead of controlling at the wrong rate."""
+@pytest.mark.parametrize("h", ["0.02", "0.05"])
+def test_a_master_step_longer_than_the_sample_period_is_refused_in_a_loop(project_root, h):
+    """h = 2 T, 5 T with the controller in the loop: refused before anything runs, with the reason
+    (closed-loop control needs h <= T; open loop at n T the loop diverges, docs/reliability.md)."""
+    with pytest.raises(ScenarioError) as info:
+        bind(load_scenario(f"faults/step-{h}", root=project_root))
+    text = str(info.value)
+    assert f"h={h}" in text and "T=0.01" in text and "closed-loop control needs h <= T" in text
+
+
+def test_fmpy_simulate_without_output_interval_runs_open_loop_with_one_warning(project_root,
+                                                                               tmp_path):
+    """FMPy coarsens the step when --output-interval is unset (0.01 -> 0.16 s for the default 110 s
+    run): the controller runs to the stop time open loop and says so once, at warning level
+    (shown here with --debug-logging: pythonfmu 0.7.0's binary passes messages only then)."""
     import subprocess
     import sys
 
     fmu = project_root / "dist" / "NeuroFuzzyController.fmu"
     out = tmp_path / "out.csv"
     proc = subprocess.run([sys.executable, "-c", "from fmpy.cli import main; main()", "simulate",
-                           str(fmu), "--stop-time", "5", "--fmi-logging", "--output-file", str(out)],
+                           str(fmu), "--debug-logging", "--output-file", str(out)],
                           capture_output=True, text=True, timeout=300)
-    assert "DISCARD" in proc.stdout + proc.stderr
-    rows = out.read_text().splitlines()[1:]
-    assert len(rows) <= 2 and all(float(r.split(",")[0]) == -10.0 for r in rows)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    text = proc.stdout + proc.stderr
+    assert text.count("[WARNING]") == 1 and "Closed-loop control needs h <= T" in text, text
+    assert "h=0.16 is 16 sample periods" in text and "[ERROR]" not in text
+    times = [float(r.split(",")[0]) for r in out.read_text().splitlines()[1:]]
+    assert times[0] == 0.0 and times[-1] == pytest.approx(110.0) and len(times) == 689
