@@ -192,7 +192,8 @@ class NeuroFuzzyController(SampledSlave, ProjectSlave):
     author = "nfbc project"
     version = "0.1.0"
     model_options = {"canHandleVariableCommunicationStepSize": True}
-    state_attributes = ("params", "host_set", "base", "y", "y_ref", "start_time", "point")
+    state_attributes = ("params", "host_set", "base", "y", "y_ref", "start_time", "point",
+                        "clock_pos")
 
     def __init__(self, **kwargs):
         builtin = builtin_config()
@@ -200,7 +201,7 @@ class NeuroFuzzyController(SampledSlave, ProjectSlave):
         self.default_experiment_values = (0.0, cfg.commissioning_time + 100.0, cfg.T)
         super().__init__(**kwargs)
         self.start_time = 0.0             # the master's start time (fmi2SetupExperiment)
-        self.point: tuple | None = None   # (t, y, y_ref) of the last communication point
+        self._reset_clock()               # point (t, y, y_ref) of the last step, clock_pos
         self.base = builtin or "default"
         self._builtin = builtin
         self.params: dict[str, float | int | bool | str] = dict(cfg.parameters())
@@ -395,7 +396,7 @@ class NeuroFuzzyController(SampledSlave, ProjectSlave):
     def initialize(self):
         self._cfg, self._ctrl, self._applied = self._configure()
         self.state = self._ctrl.initial_state()
-        self.point = None
+        self._reset_clock()
         self._use(self._ctrl)
         self._params_changed = False
 

@@ -101,14 +101,15 @@ class PidController(SampledSlave, ProjectSlave):
     author = "nfbc project"
     version = "0.1.0"
     model_options = {"canHandleVariableCommunicationStepSize": True}
-    state_attributes = ("params", "host_set", "base", "y", "y_ref", "out", "start_time", "point")
+    state_attributes = ("params", "host_set", "base", "y", "y_ref", "out", "start_time",
+                        "point", "clock_pos")
 
     def __init__(self, **kwargs):
         cfg = default_config()
         self.default_experiment_values = (0.0, cfg.commissioning_time + 100.0, cfg.T)
         super().__init__(**kwargs)
         self.start_time = 0.0
-        self.point: tuple | None = None
+        self._reset_clock()
         self.base = "default"
         ref = cfg.parameters()
         self.params: dict[str, float | int | str] = {
@@ -183,7 +184,7 @@ class PidController(SampledSlave, ProjectSlave):
     def initialize(self):
         self._ctrl, self._applied, self._effective = self._configure()
         self.pid = self._ctrl.initial_state()
-        self.point = None
+        self._reset_clock()
         self.out = {"u": 0.0, "phase": float(self.pid.phase),
                     "tracking_start": self._tracking_start(self._effective)}
 

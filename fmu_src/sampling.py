@@ -15,7 +15,10 @@ far, :meth:`SampleClock.plan` says:
   (``h = n T`` from an instant, n >= 2), else 0.
 
 Refused (ValueError naming ``T``, ``h`` and what would work): a step that passes a sample instant
-and ends between two, and a step that does not start where the previous one ended. Any step that
+and ends between two, and a step that does not start where the previous one ended. Where a step
+starts within the sample periods is carried from step to step (:meth:`SampleClock.plan`), so a
+master that sums its steps (and drifts from ``t0 + j T`` over a long run) is served as well as one
+that multiplies them. Any step that
 ends on or before the next sample instant is accepted, so any sequence of steps that reaches every
 instant works (``h = T / n`` for any whole ``n``, or variable steps), with the same samples as
 ``h = T``: the results at the sample instants are the same bits.
@@ -61,15 +64,13 @@ class SampleClock:
         """The master's time of sample ``j``."""
         return self.t0 + j * self.T
 
-    def _position(self, t: float) -> tuple[float, float]:
-        """``t`` in sample periods from ``t0``, and the tolerance of that position."""
-        tol = REL_TOL + 8.0 * _EPS * (abs(t) + abs(self.t0)) / self.T
-        return (t - self.t0) / self.T, tol
+    def plan(self, h: float, k: int, pos: tuple[int, float]) -> tuple[StepPlan, tuple[int, float]]:
+        """The plan of a step of ``h`` after ``k`` samples, and the position at its end.
 
-    def plan(self, t: float, h: float, k: int, t_expected: float | None = None) -> StepPlan:
-        """The plan of ``fmi2DoStep(t, h)`` after ``k`` samples (module docstring).
-
-        ``t_expected`` is where the previous step ended (None: not checked).
+        ``pos = (j, f)``: the step starts ``f`` sample periods (0 <= f < 1) after instant ``j``.
+        Positions are carried from step to step (not recomputed from the master's absolute
+        time), so a master that sums its steps, and drifts from ``t0 + j T`` over a long run,
+        still lands on the instants: only the steps within one period are summed.
 
         Raises
         ------
@@ -77,34 +78,30 @@ class SampleClock:
             The step is refused; the message names ``T``, ``h`` and what would work.
         """
         T = self.T
-        if not (math.isfinite(t) and math.isfinite(h) and h > 0):
-            raise ValueError(f"communication step t={t!r}, h={h!r}: must be finite, h > 0")
-        pos, tol = self._position(t)
-        if t_expected is not None and abs(t - t_expected) > tol * T:
-            raise ValueError(f"fmi2DoStep(t={t!r}) does not start where the previous step ended "
-                             f"(t={t_expected!r}); communication points must follow each other")
-        j = round(pos)
-        on_instant = abs(pos - j) <= tol
-        first = j if on_instant else math.ceil(pos)   # first instant at or after t
-        bridge = first - k
-        if bridge < 0:
-            raise ValueError(f"fmi2DoStep(t={t!r}) is before the last sample taken, at "
-                             f"t={self.instant(k - 1)!r} (sample period T={T!r})")
-        take = on_instant
-        nxt = first + 1 if take else first            # next instant not yet reached
-        end, tol_end = self._position(t + h)
-        if end <= nxt + tol_end:
-            return StepPlan(bridge, take, 0)
-        je = round(end)
-        if abs(end - je) <= tol_end:
-            return StepPlan(bridge, take, je - nxt + 1)
-        limit = self.instant(nxt) - t
+        if not (math.isfinite(h) and h > 0):
+            raise ValueError(f"communication step h={h!r}: must be finite and > 0")
+        j, f = pos
+        on = f <= REL_TOL
+        first = j if on else j + 1             # first instant at or after the step's start
+        take = on and j >= k
+        bridge = max(0, first - k)             # instants passed by earlier steps, not yet taken
+        nxt = first + 1 if take else max(first, k)
+        end = (0.0 if on else f) + h / T       # the step's end, in periods after instant j
+        tol = REL_TOL * max(1.0, end)
+        beyond = end - (nxt - j)               # periods past the next instant
+        if beyond <= tol:
+            new = (nxt, 0.0) if beyond >= -tol else (j, end)
+            return StepPlan(bridge, take, 0), new
+        whole = round(end)
+        if abs(end - whole) <= tol:
+            return StepPlan(bridge, take, j + whole - nxt + 1), (j + whole, 0.0)
+        limit = (nxt - j - (0.0 if on else f)) * T
         raise ValueError(
-            f"communication step h={h!r} from t={t!r} passes the sample instant "
-            f"t={self.instant(nxt)!r} of the sample period T={T!r} and ends between sample "
-            f"instants: a step must end on or before the next sample instant (here h <= "
-            f"{limit:.9g}; h = T/n for a whole n, e.g. {T / 2!r}, or h = T) or on a later one "
-            f"(h = n T from a sample instant, open loop only: closed-loop control needs h <= T)")
+            f"communication step h={h!r} passes the sample instant t={self.instant(nxt)!r} of the "
+            f"sample period T={T!r} and ends between sample instants: a step must end on or "
+            f"before the next sample instant (here h <= {limit:.9g}; h = T/n for a whole n, e.g. "
+            f"{T / 2!r}, or h = T) or on a later one (h = n T from a sample instant, open loop "
+            f"only: closed-loop control needs h <= T)")
 
 
 def interpolate(t_a: float, y_a: float, t_b: float, y_b: float, t: float) -> float:
@@ -118,26 +115,37 @@ def interpolate(t_a: float, y_a: float, t_b: float, y_b: float, t: float) -> flo
 class SampledSlave:
     """What the project's sampled controller FMUs share (mixed into a ProjectSlave subclass).
 
-    The slave keeps ``start_time`` (from ``fmi2SetupExperiment``) and ``point`` (``(t, y, y_ref)`` of
-    the last communication point) in its ``state_attributes``, resets ``point`` to None in
-    ``initialize()``, and in ``advance(t, h)`` calls :meth:`_plan` first (before any other check, so
-    that a refused step says why) and :meth:`_take_samples` to advance its controller state.
+    The slave keeps ``start_time`` (from ``fmi2SetupExperiment``), ``point`` (``(t, y, y_ref)`` of
+    the last communication point) and ``clock_pos`` (where in the sample periods it is) in its
+    ``state_attributes``, calls :meth:`_reset_clock` in ``initialize()``, and in
+    ``advance(t, h)`` calls :meth:`_plan` first (before any other check, so that a refused step
+    says why) and :meth:`_take_samples` last, to advance its controller state and commit.
     """
 
     start_time: float = 0.0
     point: tuple | None = None
+    clock_pos: tuple = (0, 0.0)
     _clock: SampleClock | None = None
     _warned_coarse: bool = False
+    _next_pos: tuple = (0, 0.0)
 
     def setup_experiment(self, start_time, stop_time=None, tolerance=None):
         super().setup_experiment(start_time, stop_time, tolerance)
         self.start_time = float(start_time)
 
+    def _reset_clock(self) -> None:
+        self.point, self.clock_pos = None, (0, 0.0)
+
     def _plan(self, T: float, t: float, h: float, k: int) -> StepPlan:
         clock = self._clock
         if clock is None or clock.T != T or clock.t0 != self.start_time:
             clock = self._clock = SampleClock(T, self.start_time)
-        return clock.plan(t, h, k, self.time)
+        expected = self.time
+        if not abs(t - expected) <= REL_TOL * T + 8.0 * _EPS * (abs(t) + abs(expected)):
+            raise ValueError(f"fmi2DoStep(t={t!r}) does not start where the previous step ended "
+                             f"(t={expected!r}); communication points must follow each other")
+        plan, self._next_pos = clock.plan(h, k, self.clock_pos)
+        return plan
 
     def _take_samples(self, plan: StepPlan, state, t: float, y: float, y_ref, step, bridge, copy):
         """Advance ``state`` by ``plan``; returns the new state (``state`` itself, advanced in place
@@ -159,7 +167,7 @@ class SampledSlave:
             state = work
         elif plan.take:
             step(state, y, y_ref, False)
-        self.point = (t, y, y_ref)
+        self.point, self.clock_pos = (t, y, y_ref), self._next_pos
         return state
 
     def _warn_coarse(self, plan: StepPlan, h: float, T: float) -> None:

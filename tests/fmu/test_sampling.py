@@ -66,16 +66,25 @@ def reference_run(instantiate, unzipped):
 # ------------------------------------------------------------------------------ the clock alone
 def test_sample_clock_plans():
     c = SampleClock(T, -10.0)
-    assert c.plan(-10.0, T, 0) == StepPlan(0, True, 0)                 # h = T: a sample every step
-    assert c.plan(-10.0, T / 2, 0) == StepPlan(0, True, 0)             # h = T/2: sample, then hold
-    assert c.plan(-10.0 + T / 2, T / 2, 1) == StepPlan(0, False, 0)
-    assert c.plan(-10.0 + 0.003, 0.007, 1) == StepPlan(0, False, 0)    # variable: ends on the instant
-    assert c.plan(-10.0, 16 * T, 0) == StepPlan(0, True, 16)           # n T: open loop
-    assert c.plan(-10.0 + 16 * T, 16 * T, 1) == StepPlan(15, True, 16)  # ... bridging the 15 passed
+    start = (0, 0.0)
+    assert c.plan(T, 0, start) == (StepPlan(0, True, 0), (1, 0.0))        # h = T: every step
+    plan, half = c.plan(T / 2, 0, start)                                   # h = T/2: sample ...
+    assert plan == StepPlan(0, True, 0) and half == (0, 0.5)
+    assert c.plan(T / 2, 1, half) == (StepPlan(0, False, 0), (1, 0.0))    # ... then hold
+    plan, pos = c.plan(0.003, 0, start)                                    # variable steps
+    assert c.plan(0.007, 1, pos) == (StepPlan(0, False, 0), (1, 0.0))
+    assert c.plan(16 * T, 0, start) == (StepPlan(0, True, 16), (16, 0.0))  # n T: open loop
+    assert c.plan(16 * T, 1, (16, 0.0)) == (StepPlan(15, True, 16), (32, 0.0))  # bridging 15
     with pytest.raises(ValueError, match=r"h=0.015 .* T=0.01 .*h <= 0.01"):
-        c.plan(-10.0, 1.5 * T, 0)
-    with pytest.raises(ValueError, match="does not start where the previous step ended"):
-        c.plan(-9.0, T, 0, t_expected=-10.0)
+        c.plan(1.5 * T, 0, start)
+    # a master that sums h = T/10 for an hour (360,000 steps; t drifts from t0 + j T by 1e-9 s)
+    # still takes exactly one sample per period: positions are carried within a period only
+    pos, k, t = start, 0, -10.0
+    for _ in range(360_000):
+        plan, pos = c.plan(T / 10, k, pos)
+        k += plan.take
+        t += T / 10
+    assert k == 36_000 and pos == (36_000, 0.0) and abs(t - c.instant(36_000)) > 1e-10
 
 
 # ------------------------------------------------------------------------------ finer steps
