@@ -192,7 +192,8 @@ class PidController:
         """Take ``y_k`` and return ``u_k``; ``state`` is left unchanged when it raises."""
         y = float(y)
         if not math.isfinite(y):
-            raise ValueError(f"measurement y={y!r} at t={self.time(state):.4f} s is not finite")
+            raise ValueError(f"measurement y={y!r} at tracking time {self.time(state):.4f} s is "
+                             "not finite")
         t_idx = state.k - self.n_comm
         wr = state.wr.copy()
         if t_idx < 0:
@@ -215,8 +216,8 @@ class PidController:
         u, I_next, D, v = pid_step(self.gains, self.T, state.I, state.D, e_prev, e, u_ff)
         u, I_next, D, v = float(u), float(I_next), float(D), float(v)
         if not all(math.isfinite(x) for x in (u, I_next, D)):
-            raise FloatingPointError(f"PID output u={u!r} at t={t_idx * self.T:.4f} s is not "
-                                     "finite")
+            raise FloatingPointError(f"PID output u={u!r} at tracking time {t_idx * self.T:.4f} s "
+                                     "is not finite")
         state.I, state.D, state.e_prev, state.u, state.v = I_next, D, e, u, v
         state.wr, state.yd = wr, yd
         state.phase = PHASE_TRACKING if t_idx >= 0 else PHASE_COMMISSIONING

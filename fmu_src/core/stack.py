@@ -320,14 +320,15 @@ class Controller:
         """
         y = float(y)
         if math.isinf(y):
-            raise ControllerError(f"measurement y={y!r} at t={self.time(state):.4f} s is not finite")
+            raise ControllerError(f"measurement y={y!r} at tracking time {self.time(state):.4f} s "
+                                  "is not finite")
         if math.isnan(y):
             if state.k == 0:
                 raise ControllerError("the first measurement y is missing (NaN): nothing to start from")
             if state.missing >= self.per_sample.max_missing:
                 raise ControllerError(
                     f"measurement y missing (NaN) for {state.missing + 1} consecutive samples at "
-                    f"t={self.time(state):.4f} s ({self._max_missing_text()})")
+                    f"tracking time {self.time(state):.4f} s ({self._max_missing_text()})")
         fast = self.fast
         if fast is not None and y == y and (y != state.y_raw or after_gap) and state.k > 0:
             t_idx = state.k - self.n_comm
@@ -368,7 +369,8 @@ class Controller:
         if state.k == 0:
             raise ControllerError("the first sample cannot be bridged: it needs a measurement y")
         if math.isinf(y):
-            raise ControllerError(f"bridged sample y={y!r} at t={self.time(state):.4f} s is not finite")
+            raise ControllerError(f"bridged sample y={y!r} at tracking time "
+                                  f"{self.time(state):.4f} s is not finite")
         with np.errstate(all="ignore"):
             return self._step(state, y, y_ref, bridged=True, identify=identify)
 
@@ -389,7 +391,7 @@ class Controller:
                 if work.missing >= self.per_sample.max_missing:
                     raise ControllerError(
                         f"measurement y stuck at {y!r} and bridged for {work.missing} samples at "
-                        f"t={self.time(work):.4f} s ({self._max_missing_text()})")
+                        f"tracking time {self.time(work):.4f} s ({self._max_missing_text()})")
         if work.k == 0:
             self._start(work, y)
         else:
@@ -470,8 +472,8 @@ class Controller:
         if math.isfinite(cfg.u_max):
             u = min(max(u, -cfg.u_max), cfg.u_max)
         if not math.isfinite(u):
-            raise ControllerError(f"control u={u!r} at t={t_idx * T:.4f} s is not finite "
-                                  f"(x_hat={x!r})")
+            raise ControllerError(f"control u={u!r} at tracking time {t_idx * T:.4f} s is not "
+                                  f"finite (x_hat={x!r})")
         self._identified_diag(work)
         work.u, work.y_prev = u, y
         work.k += 1
