@@ -145,3 +145,14 @@ def test_figures_are_made_after_a_successful_run(loop_file, tmp_path, monkeypatc
     assert calls == [out]
     assert main(["run", str(loop_file), "--out", str(out), "--quiet", "--no-figures"]) == 0
     assert calls == [out]
+
+
+def test_run_step_overrides_the_communication_step(loop_file, tmp_path):
+    out = tmp_path / "fine"
+    proc = nfbc("run", loop_file, "--out", out, "--no-figures", "--step", "0.005",
+                "--stop-time", "0.5", "--quiet")
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["step"] == 0.005 and summary["rows"] == 100
+    bad = nfbc("run", loop_file, "--out", tmp_path / "bad", "--step", "0.003")
+    assert_one_line_error(bad, "--step")

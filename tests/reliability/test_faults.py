@@ -97,6 +97,15 @@ def test_finer_master_steps_track_with_the_samples_of_the_sample_period(project_
     assert fine["metrics"]["rms_e"] <= 0.005
 
 
+def test_a_master_step_not_dividing_the_sample_period_is_refused_in_a_loop(project_root):
+    """h = 0.004 s: the FMU would refuse the step passing t = 0.01 s; nfbc says so at once."""
+    from cosim.scenario import with_overrides
+
+    sc = with_overrides(load_scenario("paper-payload", root=project_root), step=0.004)
+    with pytest.raises(ScenarioError, match=r"h=0.004 s does not divide the sample period T=0.01"):
+        bind(sc)
+
+
 @pytest.mark.parametrize("h", ["0.02", "0.05"])
 def test_a_master_step_longer_than_the_sample_period_is_refused_in_a_loop(project_root, h):
     """h = 2 T, 5 T with the controller in the loop: refused before anything runs, with the reason

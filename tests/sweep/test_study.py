@@ -200,3 +200,17 @@ def test_draw_value_relative_needs_nominal():
         draw_value(st.draws[0], 0, 0, None)
     x = draw_value(st.draws[0], 0, 0, 10.0)
     assert 8.0 <= x <= 12.0 and math.isfinite(x)
+
+
+def test_a_study_may_set_the_communication_step():
+    """`step` overrides the base scenario's (e.g. a grid over controller.T needs h = T/n of each)."""
+    from cosim.sweep import base_scenario
+
+    st = study(step=0.001, grid={"controller.T": [0.01, 0.005, 0.001]})
+    assert st.step == 0.001
+    base = base_scenario(st)
+    assert base.step == 0.001 and base.n_steps == 50_000
+    with pytest.raises(StudyError, match="'step' must be > 0"):
+        study(step=0.0)
+    with pytest.raises(StudyError, match="whole number of steps"):
+        base_scenario(study(step=0.003, grid={"plant.m_p": [1.0, 2.0]}))
