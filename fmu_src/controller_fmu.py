@@ -74,24 +74,35 @@ _ZETA_NAMES = ("y", "y'", "y''", "y'''")
 
 # Flat-parameter base name -> (unit, description).
 _PARAMETER_TEXT = {
-    "T": ("s", "sample period"),
+    "T": ("s", "sample period (the design is re-discretised for it; T <= eta and c_i T < 1)"),
     "identify": (None, "run the neuro-fuzzy identifier (Section 2)"),
     "id_data": (None, "identification data: 'filter' (state-variable filters of y, u) or 'observer'"),
-    "lam": (None, "RLS forgetting factor during commissioning"),
-    "P0": (None, "initial RLS covariance P0 = P0 I"),
-    "p_min": (None, "lower clip of the RLS covariance eigenvalues"),
-    "p_max": (None, "upper clip of the RLS covariance eigenvalues"),
+    "lam": (None, "RLS forgetting factor during commissioning, per 0.01 s (lam^(T/0.01 s) per "
+                  "sample)"),
+    "P0": (None, "initial RLS covariance P0 = P0 I, at T = 0.01 s (scaled by T/0.01 s)"),
+    "p_min": (None, "lower clip of the RLS covariance eigenvalues, at T = 0.01 s (scaled by "
+                    "T/0.01 s)"),
+    "p_max": (None, "upper clip of the RLS covariance eigenvalues, at T = 0.01 s (scaled by "
+                    "T/0.01 s)"),
     "rls_normalize": (None, "normalised RLS (regressor divided by sqrt(1 + |phi|^2))"),
     "svf_lambda": ("1/s", "state-variable filter pole"),
     "track_adapt": (None, "what adapts while tracking: 'all', 'f', 'constants' or 'none'"),
-    "track_lam": (None, "RLS forgetting factor while tracking"),
-    "track_P0": (None, "RLS covariance reset value when tracking starts"),
-    "track_p_min": (None, "lower clip of the RLS covariance eigenvalues while tracking"),
-    "track_p_max": (None, "upper clip of the RLS covariance eigenvalues while tracking"),
+    "track_lam": (None, "RLS forgetting factor while tracking, per 0.01 s"),
+    "track_P0": (None, "RLS covariance reset value when tracking starts, at T = 0.01 s"),
+    "track_p_min": (None, "lower clip of the RLS covariance eigenvalues while tracking, at "
+                          "T = 0.01 s"),
+    "track_p_max": (None, "upper clip of the RLS covariance eigenvalues while tracking, at "
+                          "T = 0.01 s"),
+    "change_P0": (None, "RLS covariance of a restart after a detected change, at T = 0.01 s"),
+    "max_missing": (None, "consecutive missing samples bridged on the model, counted at "
+                          "T = 0.01 s (scaled by 0.01 s/T): more is refused"),
+    "id_recover": (None, "samples without identification after a sensor fault, counted at "
+                         "T = 0.01 s (scaled by 0.01 s/T)"),
     "eta": ("s", "observer (12) high-gain parameter epsilon"),
     "L": (None, "observer (12) gain L_{i}"),
     "extended": (None, "extended observer state sigma_hat"),
-    "observer_substeps": (None, "RK4 sub-steps of the observer per sample"),
+    "observer_substeps": (None, "RK4 sub-steps of the observer per 0.01 s (at least one per "
+                                "sample)"),
     "observer_model_while_commissioning": (None, "use the identified model in (12) before tracking"),
     "as_printed": (None, "accept the paper's printed (non-Hurwitz) observer gains"),
     "c": ("1/s", "backstepping gain c_{i} (15)"),
@@ -113,7 +124,8 @@ _PARAMETER_TEXT = {
     "ref_gain": (None, "gain of the reference filter"),
     "ref_amplitude": (None, "square-wave amplitude (the paper: 10)"),
     "ref_period": ("s", "square-wave period (the paper: 20 s)"),
-    "commissioning_time": ("s", "commissioning phase before tracking (excitation, then settle)"),
+    "commissioning_time": ("s", "commissioning phase before tracking (excitation, then settle): "
+                                "tracking starts at start time + commissioning_time"),
     "settle_time": ("s", "quiet end of the commissioning phase"),
     "excitation_rms": ("N.m", "RMS of the multisine excitation"),
     "excitation_omega_min": ("rad/s", "lowest multisine frequency"),
