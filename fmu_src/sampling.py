@@ -18,9 +18,8 @@ Refused (ValueError naming ``T``, ``h`` and what would work): a step that passes
 and ends between two, and a step that does not start where the previous one ended. Where a step
 starts within the sample periods is carried from step to step (:meth:`SampleClock.plan`), so a
 master that sums its steps (and drifts from ``t0 + j T`` over a long run) is served as well as one
-that multiplies them. Any step that
-ends on or before the next sample instant is accepted, so any sequence of steps that reaches every
-instant works (``h = T / n`` for any whole ``n``, or variable steps), with the same samples as
+that multiplies them. Any step that ends on or before the next sample instant is accepted, so any
+sequence of steps that reaches every instant works (``h = T / n`` for any whole ``n``, or variable steps), with the same samples as
 ``h = T``: the results at the sample instants are the same bits.
 """
 from __future__ import annotations

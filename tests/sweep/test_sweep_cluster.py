@@ -104,23 +104,27 @@ def test_failing_runs_are_recorded_and_the_others_finish(cluster, payload_scenar
         stop_time = 0.3
         [grid]
         "plant.m_p" = [-1.0, 1.0]                 # -1 kg: the plant FMU refuses to initialise
-        "controller.c[4]" = [20.0, 1e5]           # c4 = 1e5: the loop blows up at about 0.18 s
+        "controller.L[5]" = [1.0, -5.0]           # L[5] = -5: a non-Hurwitz observer (accepted
+                                                  # with as_printed): x_hat blows up at about 0.02 s
+        [set]
+        "controller.as_printed" = true            # lets L[5] = -5 through (no effect on L[5] = 1)
         """, scn=payload_scenario)
     out = tmp_path / "study"
     agg = run_study(load_study(st), out, scheduler=cluster, progress=False)
-    recs = {(r["values"]["plant.m_p"], r["values"]["controller.c[4]"]): r
+    recs = {(r["values"]["plant.m_p"], r["values"]["controller.L[5]"]): r
             for r in read_journal(out / "runs.jsonl")}
     assert agg["complete"] and len(recs) == 4
-    ok = recs[(1.0, 20.0)]
+    ok = recs[(1.0, 1.0)]
     assert ok["status"] == "ok" and ok["steps_completed"] == 230
-    _, summary = serial(payload_scenario, 0.3, ok["values"], tmp_path / "serial")
+    _, summary = serial(payload_scenario, 0.3, {**ok["values"], "controller.as_printed": True},
+                        tmp_path / "serial")
     assert ok["metrics"]["rms_e"] == summary["metrics"]["rms_e"]
-    div = recs[(1.0, 1e5)]
+    div = recs[(1.0, -5.0)]
     assert div["status"] == "diverged" and div["failed_instance"] == "controller"
     assert "max |y - y_d|" in div["message"] and "fmi2DoStep returned discard" in div["message"]
     assert 0 < div["steps_completed"] < 230
-    for c4 in (20.0, 1e5):
-        err = recs[(-1.0, c4)]
+    for l5 in (1.0, -5.0):
+        err = recs[(-1.0, l5)]
         assert err["status"] == "error" and err["failed_instance"] == "plant"
         assert "fmi2ExitInitializationMode" in err["message"] and err["steps_completed"] == 0
     assert agg["status_counts"] == {"ok": 1, "diverged": 1, "error": 2, "timeout": 0,
