@@ -1,7 +1,9 @@
 """What the project's plant FMUs share: parameter handling, validation and the step with u held.
 
 A plant slave names its parameter dataclass, the names of its parameters, which of them are tunable
-and its integrator ``step(x, u, h, params, substeps)``; it registers its own variables. Its derived
+and its integrator ``step(x, u, h, params, substeps)``; it registers its own variables. Any
+communication step ``h`` is integrated with sub-steps of bounded size: the parameter ``substeps``
+counts RK4 sub-steps per 0.01 s (:func:`plant_model.stepping.substeps_for`). Its derived
 outputs may cache on ``self._cache``, which is cleared whenever the state or parameters may change.
 
 Each name of ``parameter_names`` is a :class:`_Parameter` attribute of the class: a plain value whose
@@ -18,8 +20,9 @@ import numpy as np
 
 from fmu_src.fmi_support import ProjectSlave
 
-__all__ = ["PlantSlave"]
+from .stepping import substeps_for
 
+__all__ = ["PlantSlave"]
 
 class _Parameter:
     """Class attribute holding one plant parameter per instance; assigning it sets ``_params_dirty``.
@@ -95,7 +98,7 @@ class PlantSlave(ProjectSlave):
         u = float(self.u)
         if not math.isfinite(u):
             raise ValueError(f"input u={u!r} is not finite")
-        x = self.integrate(self.x, u, h, p, self.substeps)
+        x = self.integrate(self.x, u, h, p, substeps_for(h, self.substeps))
         if not all(map(math.isfinite, x.tolist())):
             raise FloatingPointError(f"the plant state became non-finite: {x!r}")
         self.x, self._p = x, p

@@ -192,7 +192,8 @@ class PidController:
         """Take ``y_k`` and return ``u_k``; ``state`` is left unchanged when it raises."""
         y = float(y)
         if not math.isfinite(y):
-            raise ValueError(f"measurement y={y!r} at t={self.time(state):.4f} s is not finite")
+            raise ValueError(f"measurement y={y!r} at tracking time {self.time(state):.4f} s is "
+                             "not finite")
         t_idx = state.k - self.n_comm
         wr = state.wr.copy()
         if t_idx < 0:
@@ -215,13 +216,30 @@ class PidController:
         u, I_next, D, v = pid_step(self.gains, self.T, state.I, state.D, e_prev, e, u_ff)
         u, I_next, D, v = float(u), float(I_next), float(D), float(v)
         if not all(math.isfinite(x) for x in (u, I_next, D)):
-            raise FloatingPointError(f"PID output u={u!r} at t={t_idx * self.T:.4f} s is not "
-                                     "finite")
+            raise FloatingPointError(f"PID output u={u!r} at tracking time {t_idx * self.T:.4f} s "
+                                     "is not finite")
         state.I, state.D, state.e_prev, state.u, state.v = I_next, D, e, u, v
         state.wr, state.yd = wr, yd
         state.phase = PHASE_TRACKING if t_idx >= 0 else PHASE_COMMISSIONING
         state.k += 1
         return u
+
+    def bridge(self, state: PidState, y: float, y_ref: float | None = None) -> float:
+        """A sample no communication point reaches (a master step longer than ``T``): ``y`` is
+        the value to use for it (e.g. interpolated between the communication points around it).
+        The reference, the derivative filter and the integrator advance as in :meth:`step`, but
+        the control stays ``u_(k-1)``, which the master holds over its step (the integrator's
+        back-calculation sees the held value). Returns it; ``state`` is left unchanged when it
+        raises (a non-finite ``y``)."""
+        held = state.u
+        work = state.copy()
+        self.step(work, y, y_ref)
+        if math.isfinite(self.gains.Tt):
+            # the integrator's back-calculation term with the torque actually applied
+            work.I += self.T * (held - work.u) / self.gains.Tt
+        work.u = held
+        state.__dict__.update(work.__dict__)
+        return held
 
     def outputs(self, state: PidState) -> dict[str, float]:
         """Named outputs after the last step (FMU output names)."""
