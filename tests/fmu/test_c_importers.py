@@ -161,9 +161,11 @@ def test_fmu_runs_in_c_importer_with_fmpys_numbers(dist, tmp_path, name, importe
 def test_controller_alone_says_why_it_stops(dist, tmp_path, importer):
     """fmusim and fmuCheck feed the controller its start value y = 0: after max_missing samples of
     a stuck sensor it refuses the step (fmi2Discard, fmi2Terminated true) and says why at
-    fmi2Error, which both tools show with their default settings."""
+    fmi2Error, which both tools show with their default settings. Both start at the
+    DefaultExperiment's start time 0: tracking (and the reference's motion the stuck-sensor test
+    needs) starts at commissioning_time = 10 s, the refusal comes 0.72 s later."""
     run = run_fmusim if importer == "fmusim" else run_fmucheck
-    result, log = run(dist["NeuroFuzzyController"], STOP["NeuroFuzzyController"], tmp_path)
-    assert abs(result["time"][-1] - 0.72) < 0.015, result["time"][-1]
+    result, log = run(dist["NeuroFuzzyController"], 12.0, tmp_path)
+    assert abs(result["time"][-1] - 10.72) < 0.015, result["time"][-1]
     assert "measurement y stuck at 0.0" in log and "max_missing=50" in log, log[-2000:]
     assert result["sensor_ok"][-1] == 0.0
