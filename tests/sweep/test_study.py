@@ -1,4 +1,4 @@
-"""The study schema and the pure functions of cosim.sweep (no FMU, no Dask)."""
+"""The study schema and the pure functions of cosim.sweep (no Dask; one test reads the session's FMUs)."""
 from __future__ import annotations
 
 import json
@@ -202,15 +202,26 @@ def test_draw_value_relative_needs_nominal():
     assert 8.0 <= x <= 12.0 and math.isfinite(x)
 
 
-def test_a_study_may_set_the_communication_step():
+def test_a_study_may_set_the_communication_step(sweep_fmus, tmp_path):
     """`step` overrides the base scenario's (e.g. a grid over controller.T needs h = T/n of each)."""
+    from cosim.scenario import SCENARIO_DIR
     from cosim.sweep import base_scenario
 
-    st = study(step=0.001, grid={"controller.T": [0.01, 0.005, 0.001]})
+    # paper-payload (-10 .. 40 s) on the session's FMUs (a clean clone has no dist/)
+    text = (SCENARIO_DIR / "paper-payload.toml").read_text(encoding="utf-8")
+    for key, model in (("controller", "NeuroFuzzyController"), ("plant", "FlexibleJointPlant")):
+        text = text.replace(f'path = "dist/{model}.fmu"', f'path = "{sweep_fmus[key]}"')
+    scenario = tmp_path / "paper-payload.toml"
+    scenario.write_text(text, encoding="utf-8")
+
+    def study_of(**kw):
+        return parse_study({"scenario": str(scenario), **kw}, name="t")
+
+    st = study_of(step=0.001, grid={"controller.T": [0.01, 0.005, 0.001]})
     assert st.step == 0.001
     base = base_scenario(st)
     assert base.step == 0.001 and base.n_steps == 50_000
     with pytest.raises(StudyError, match="'step' must be > 0"):
         study(step=0.0)
     with pytest.raises(StudyError, match="whole number of steps"):
-        base_scenario(study(step=0.003, grid={"plant.m_p": [1.0, 2.0]}))
+        base_scenario(study_of(step=0.003, grid={"plant.m_p": [1.0, 2.0]}))
