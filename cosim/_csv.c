@@ -14,6 +14,7 @@
  * POW5_INV_SPLIT[i] = 2^(bitlength(5^i) - 1 + 125) // 5^i + 1), low and high 64-bit halves; the test
  * recomputes them with Python integers.
  */
+#include <limits.h>
 #include <stdbool.h>
 #include <stdint.h>
 #include <string.h>
@@ -930,10 +931,16 @@ static int format_repr(const double f, char *const out)
     return n;
 }
 
-/* n_rows rows of n_cols values (row-major) as CSV lines, each ended by '\n'; out must hold
- * n_rows * (25 * n_cols + 1) bytes. Returns the number of bytes written. */
-long nfbc_format_rows(const double *values, long n_rows, long n_cols, char *out)
+/* n_rows rows of n_cols values (row-major, n_values of them) as CSV lines, each ended by '\n',
+ * into out (out_size bytes, at least n_rows * (25 * n_cols + 1): 24 characters per value at most,
+ * and its separator). Returns the number of bytes written, or -1 (nothing written) when the
+ * values or the output buffer are smaller than that. */
+long nfbc_format_rows(const double *values, long n_values, long n_rows, long n_cols, char *out,
+                      long out_size)
 {
+    if (n_rows < 0 || n_cols < 1 || n_values < 0 || n_rows > n_values / n_cols
+        || n_rows > out_size / (25 * n_cols + 1) || n_cols > (LONG_MAX - 1) / 25)
+        return -1;
     char *p = out;
     for (long r = 0; r < n_rows; ++r) {
         for (long c = 0; c < n_cols; ++c) {

@@ -284,12 +284,17 @@ class FmuInstance:
             raise RunFailure(self.name, function, None, t, msg) from None
 
     def _call_message(self) -> str:
-        """The most severe (latest among equals) message logged during the failing call."""
+        """The most severe (latest among equals) message logged during the failing call, after
+        the first error-level one when that is less severe: a pythonfmu FMU logs what went wrong
+        as an error and then only 'Fatal py exception encountered ... unknown error'."""
         if not self._current:
             return ""
         worst = max(m[1] for m in self._current)
-        pick = [m for m in self._current if m[1] == worst][-1]
-        return _one_line(pick[3])
+        pick = _one_line([m for m in self._current if m[1] == worst][-1][3])
+        first_error = next((m for m in self._current if _FMI2_ERROR <= m[1] < worst), None)
+        if first_error is not None:
+            return f"{_one_line(first_error[3])} ({pick})"
+        return pick
 
     def instantiate(self) -> None:
         try:

@@ -47,7 +47,8 @@ def _compiled_formatter():
         if lib is not None:
             try:
                 fn = lib.nfbc_format_rows
-                fn.argtypes = [ctypes.c_void_p, ctypes.c_long, ctypes.c_long, ctypes.c_char_p]
+                L = ctypes.c_long
+                fn.argtypes = [ctypes.c_void_p, L, L, L, ctypes.c_char_p, L]
                 fn.restype = ctypes.c_long
             except AttributeError:
                 fn = None
@@ -78,8 +79,14 @@ def format_rows(values: array, width: int) -> str:
     fn = _compiled_formatter()
     if fn is None:
         return ((",".join(["%r"] * width) + "\n") * n) % tuple(values)
-    buf = ctypes.create_string_buffer(n * (_MAX_CHARS * width + 1))
-    length = fn(values.buffer_info()[0], n, width, buf)
+    if not isinstance(values, array) or values.typecode != "d":
+        values = array("d", values)      # the C formatter reads doubles
+    size = n * (_MAX_CHARS * width + 1)
+    buf = ctypes.create_string_buffer(size)
+    address, n_values = values.buffer_info()
+    length = fn(address, n_values, n, width, buf, size)
+    if length < 0:        # the formatter checks the sizes again; never for these
+        raise ValueError(f"_csv.c refused {n} rows of {width} values ({n_values} given)")
     return ctypes.string_at(buf, length).decode("ascii")
 
 

@@ -46,6 +46,7 @@ from pythonfmu.enums import Fmi2Causality, Fmi2Variability
 
 from .core.config_file import load_config
 from .core.configs import default_config, paper_config
+from .core.limits import BOUNDS
 from .core.stack import Controller, ControllerState
 from .fmi_support import ProjectSlave, tunable
 
@@ -348,7 +349,8 @@ class NeuroFuzzyController(ProjectSlave):
         if isinstance(value, bool):
             self.boolean(name, **kw)
         elif isinstance(value, int):
-            self.integer(name, **kw)
+            bound = BOUNDS[name]     # every Integer parameter has its range (in the description)
+            self.integer(name, min=bound.lo, max=bound.hi, **kw)
         elif isinstance(value, str):
             self.string(name, **kw)
         else:

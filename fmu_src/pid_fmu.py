@@ -30,6 +30,7 @@ from pythonfmu.enums import Fmi2Causality, Fmi2Variability
 
 from .controller_fmu import base_config
 from .core.configs import default_config
+from .core.limits import BOUNDS
 from .core.pid import TUNED, PidGains, PidState
 from .core.pid import PidController as PidCore
 from .fmi_support import ProjectSlave, tunable
@@ -145,7 +146,8 @@ class PidController(ProjectSlave):
         if isinstance(value, str):
             self.string(name, **kw)
         elif isinstance(value, int) and not isinstance(value, bool):
-            self.integer(name, **kw)
+            bound = BOUNDS[name]     # every Integer parameter has its range (in the description)
+            self.integer(name, min=bound.lo, max=bound.hi, **kw)
         else:
             self.real(name, unit=unit, **kw)
 

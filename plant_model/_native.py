@@ -27,8 +27,9 @@ def _bind(lib: ctypes.CDLL) -> ctypes.CDLL:
     P, D, I = ctypes.c_void_p, ctypes.c_double, ctypes.c_int
     for name in ("nfbc_flexible_joint_step", "nfbc_dc_motor_arm_step"):
         fn = getattr(lib, name)
-        fn.argtypes = [P, P, D, D, I]   # coefficients, state (in/out), u, h, substeps
-        fn.restype = None
+        # coefficients and their count, state (in/out) and its length, u, h, substeps
+        fn.argtypes = [P, I, P, I, D, D, I]
+        fn.restype = I                  # 0, or 1: sizes or substeps refused, state untouched
     return lib
 
 
@@ -58,7 +59,8 @@ class CompiledStep:
     Parameters
     ----------
     function : str
-        Name of the C step in ``_plant.c``: ``(coefficients, state in/out, u, h, substeps)``.
+        Name of the C step in ``_plant.c``: ``(coefficients, their count, state in/out, its
+        length, u, h, substeps)``.
     n_state : int
         Length of the state.
     coefficients : callable
@@ -92,5 +94,8 @@ class CompiledStep:
             values = self.coefficients(p)
             self._last = (p, (ctypes.c_double * len(values))(*values))
         state = self._state.from_buffer_copy(np.ascontiguousarray(x))
-        getattr(lib, self.function)(self._last[1], state, float(u), float(h), substeps)
+        coefficients = self._last[1]
+        if getattr(lib, self.function)(coefficients, len(coefficients), state, self.n_state,
+                                       float(u), float(h), substeps):
+            return self.reference(x, u, h, p, substeps)   # refused (never for these sizes)
         return np.frombuffer(state)      # the new state, in the buffer the step wrote

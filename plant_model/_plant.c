@@ -5,7 +5,8 @@
  * -fno-fast-math), the results are bit-identical to it (tests/plant/test_native_plant.py). The
  * parameter-derived coefficients are computed in Python (the same expressions as the reference,
  * powers included) and passed in; these functions only integrate. Inputs are validated by the
- * Python callers.
+ * Python callers; each function checks the sizes of its buffers and its sub-step count again, and
+ * returns 1 (nothing written) when they are not its own.
  */
 #include <math.h>
 
@@ -21,9 +22,17 @@ static void fj_f(const double *c, double u, double x1, double x2, double x3, dou
     *o4 = (kr * x1 + dr * x2 - kr2 * x3 - c4 * x4 + u) / J;
 }
 
-/* Advance x[0..3] in place over h with u held, by `substeps` classical RK4 steps. */
-void nfbc_flexible_joint_step(const double *c, double *x, double u, double h, int substeps)
+#define FJ_NC 9
+#define FJ_NX 4
+#define DC_NC 6
+#define DC_NX 3
+
+/* Advance x[0..3] in place over h with u held, by `substeps` classical RK4 steps; c holds n_c
+ * coefficients, x n_x values. Returns 0, or 1 (sizes or substeps refused, x untouched). */
+int nfbc_flexible_joint_step(const double *c, int n_c, double *x, int n_x, double u, double h,
+                             int substeps)
 {
+    if (n_c != FJ_NC || n_x != FJ_NX || substeps < 1) return 1;
     double x1 = x[0], x2 = x[1], x3 = x[2], x4 = x[3];
     const double dt = h / (double)substeps;
     const double half = 0.5 * dt, sixth = dt / 6.0;
@@ -42,6 +51,7 @@ void nfbc_flexible_joint_step(const double *c, double *x, double u, double h, in
         x4 = x4 + sixth * (a4 + 2.0 * b4 + 2.0 * c4_ + d4);
     }
     x[0] = x1; x[1] = x2; x[2] = x3; x[3] = x4;
+    return 0;
 }
 
 /* DC-motor arm: coefficients c = {K, b, G = m g l, J_t, R, L} (dc_motor_arm.derivatives). */
@@ -56,9 +66,11 @@ static void dc_f(const double *c, double u, const double *x, double *o)
 
 /* Advance x[0..2] in place; the reference's numpy expressions, element by element:
  * k2 at x + (0.5 dt) k1, k3 at x + (0.5 dt) k2, k4 at x + dt k3,
- * x + (dt / 6) (((k1 + 2 k2) + 2 k3) + k4). */
-void nfbc_dc_motor_arm_step(const double *c, double *x, double u, double h, int substeps)
+ * x + (dt / 6) (((k1 + 2 k2) + 2 k3) + k4). Sizes and return value as above. */
+int nfbc_dc_motor_arm_step(const double *c, int n_c, double *x, int n_x, double u, double h,
+                           int substeps)
 {
+    if (n_c != DC_NC || n_x != DC_NX || substeps < 1) return 1;
     const double dt = h / (double)substeps;
     const double half = 0.5 * dt, sixth = dt / 6.0;
     double k1[3], k2[3], k3[3], k4[3], y[3];
@@ -72,4 +84,5 @@ void nfbc_dc_motor_arm_step(const double *c, double *x, double u, double h, int 
         dc_f(c, u, y, k4);
         for (int j = 0; j < 3; ++j) x[j] = x[j] + sixth * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j]);
     }
+    return 0;
 }

@@ -32,7 +32,7 @@ import numpy as np
 from fmu_src.fmi_support import tunable
 from pythonfmu.enums import Fmi2Causality
 
-from .plant_slave import PlantSlave
+from .plant_slave import MAX_SUBSTEPS, PlantSlave
 from .flexible_joint import FlexibleJointParams, step, true_functions
 
 __all__ = ["FlexibleJointPlant"]
@@ -115,6 +115,7 @@ class FlexibleJointPlant(PlantSlave):
                         unit=list(_STATE_UNITS),
                         description=[f"initial x{i + 1}: {n}" for i, n in enumerate(_STATE_NAMES)])
         self.integer("substeps", causality=PAR, variability=tunable(False), min=1,
+                     max=MAX_SUBSTEPS,
                      description="classical RK4 sub-steps per communication step")
 
     # -- helpers -----------------------------------------------------------------------------

@@ -18,7 +18,14 @@ import numpy as np
 
 from fmu_src.fmi_support import ProjectSlave
 
-__all__ = ["PlantSlave"]
+__all__ = ["PlantSlave", "MAX_SUBSTEPS"]
+
+# RK4 sub-steps per communication step: 10^5 of a 0.01 s step are 1e-7 s each, where the truncation
+# error (~ (h/n)^4) is far below rounding; more only cost time (10^5 take about 10 ms in C, 1 s in
+# Python, per step).
+MAX_SUBSTEPS = 100_000
+SUBSTEPS_RULE = (f"must be an integer in [1, {MAX_SUBSTEPS}] (RK4 sub-steps per communication "
+                 "step; beyond that they add only rounding and time)")
 
 
 class _Parameter:
@@ -71,8 +78,9 @@ class PlantSlave(ProjectSlave):
         self._p = self._params()
         self._params_dirty = False
         substeps = self.substeps
-        if isinstance(substeps, bool) or int(substeps) != substeps or substeps < 1:
-            raise ValueError(f"plant parameter substeps={substeps!r}: must be an integer >= 1")
+        if (isinstance(substeps, bool) or int(substeps) != substeps
+                or not 1 <= substeps <= MAX_SUBSTEPS):
+            raise ValueError(f"plant parameter substeps={substeps!r}: {SUBSTEPS_RULE}")
         self.substeps = int(substeps)
         x0 = np.array(self.x0, dtype=float)
         for i, value in enumerate(x0.tolist(), start=1):

@@ -25,9 +25,16 @@ typedef struct {
     double output_scale;
 } anfis_t;
 
-static void anfis_unpack(const int *iv, const double *dv, anfis_t *a)
+/* Unpack and check a network reading nx signals: every count within the buffers below (P <= MAXN
+ * premises, R <= MAXR rules, nc <= MAXN consequents, MAXR memberships in all), every index within
+ * its range. Returns 0, or 1 (refused: nothing may be evaluated). */
+static int anfis_unpack(const int *iv, const double *dv, int nx, anfis_t *a)
 {
     a->P = iv[0]; a->R = iv[1]; a->order = iv[2]; a->nc = iv[3];
+    if (a->P < 0 || a->P > MAXN || a->R < 1 || a->R > MAXR || (a->P == 0 && a->R != 1)
+        || (a->order != 0 && a->order != 1) || a->nc < 1 || a->nc > MAXN
+        || (a->order == 0 && a->nc != 1))
+        return 1;
     a->sig = iv + 4;
     a->nmf = a->sig + a->P;
     a->combos = a->nmf + a->P;
@@ -35,8 +42,19 @@ static void anfis_unpack(const int *iv, const double *dv, anfis_t *a)
     a->output_scale = dv[0];
     a->mf = dv + 1;
     int nmf_total = 0;
-    for (int p = 0; p < a->P; ++p) nmf_total += a->nmf[p];
+    for (int p = 0; p < a->P; ++p) {
+        if (a->sig[p] < 0 || a->sig[p] >= nx || a->nmf[p] < 1 || a->nmf[p] > MAXR - nmf_total)
+            return 1;
+        nmf_total += a->nmf[p];
+    }
+    for (int r = 0; r < a->R; ++r)
+        for (int p = 0; p < a->P; ++p)
+            if (a->combos[r * a->P + p] < 0 || a->combos[r * a->P + p] >= a->nmf[p]) return 1;
+    if (a->order == 1)
+        for (int l = 0; l < a->nc - 1; ++l)
+            if (a->cons_idx[l] < 0 || a->cons_idx[l] >= nx) return 1;
     a->cons_scale = a->mf + 3 * nmf_total;
+    return 0;
 }
 
 static double bell(double x, double c, double a, double b)
@@ -132,9 +150,12 @@ typedef struct {
     int nf;
 } model_t;
 
-static void model_unpack(const double *dv, const int *fi, const double *fd, const int *gi,
-                         const double *gd, model_t *md)
+/* Unpack and check a model descriptor: 2 <= m < MAXN, n = m or m + 1, the networks as
+ * anfis_unpack checks them. Returns 0, or 1 (refused). */
+static int model_unpack(const double *dv, const int *fi, const double *fd, const int *gi,
+                        const double *gd, model_t *md)
 {
+    if (!(dv[0] >= 2 && dv[0] <= MAXN - 1 && dv[1] >= dv[0] && dv[1] <= dv[0] + 1)) return 1;
     md->m = (int)dv[0]; md->n = (int)dv[1]; md->has_f = (int)dv[2]; md->has_g = (int)dv[3];
     md->f_m = dv[4]; md->g_m = dv[5]; md->g_lo = dv[6]; md->g_hi = dv[7];
     md->f = dv + 8;
@@ -142,8 +163,12 @@ static void model_unpack(const double *dv, const int *fi, const double *fd, cons
     md->gain = md->g + (md->m - 1);
     md->Jinv = md->gain + md->n;
     md->nf = 0;
-    if (md->has_f) { anfis_unpack(fi, fd, &md->fnet); md->nf = md->fnet.R * md->fnet.nc; }
-    if (md->has_g) anfis_unpack(gi, gd, &md->gnet);
+    if (md->has_f) {
+        if (anfis_unpack(fi, fd, md->m, &md->fnet)) return 1;
+        md->nf = md->fnet.R * md->fnet.nc;
+    }
+    if (md->has_g && anfis_unpack(gi, gd, md->m, &md->gnet)) return 1;
+    return 0;
 }
 
 /* F_hat(x, u) of the chain model into out[m]; returns 0, or 1 if the networks are undefined */
@@ -182,13 +207,13 @@ static int observer_rhs(const model_t *md, const double *xe, double y, double u,
 }
 
 /* Observer (12) over one sample: xe[n] in place (open_loop: no output injection, for a missing
- * sample). Returns 0 ok, 1 undefined model, 2 non-finite. */
+ * sample). Returns 0 ok, 1 undefined model, 2 non-finite, 3 descriptor refused. */
 int nfbc_observer_advance(const double *dv, const int *fi, const double *fd, const int *gi,
                           const double *gd, const double *theta, double *xe, double y_prev,
                           double y_now, double u, double T, int nsub, int open_loop)
 {
     model_t md;
-    model_unpack(dv, fi, fd, gi, gd, &md);
+    if (model_unpack(dv, fi, fd, gi, gd, &md) || nsub < 1) return 3;
     int n = md.n;
     double dt = T / nsub, dy = (y_now - y_prev) / nsub;
     double k1[MAXN], k2[MAXN], k3[MAXN], k4[MAXN], xa[MAXN];
@@ -208,13 +233,14 @@ int nfbc_observer_advance(const double *dv, const int *fi, const double *fd, con
     return 0;
 }
 
-/* Identified system (4) over one sample: xi[m] in place. Returns 0 ok, 1 undefined model. */
+/* Identified system (4) over one sample: xi[m] in place. Returns 0 ok, 1 undefined model,
+ * 3 descriptor refused. */
 int nfbc_model_advance(const double *dv, const int *fi, const double *fd, const int *gi,
                        const double *gd, const double *theta, double *xi, double u, double T,
                        int nsub)
 {
     model_t md;
-    model_unpack(dv, fi, fd, gi, gd, &md);
+    if (model_unpack(dv, fi, fd, gi, gd, &md) || nsub < 1) return 3;
     int m = md.m;
     double dt = T / nsub;
     double k1[MAXN], k2[MAXN], k3[MAXN], k4[MAXN], xa[MAXN];
@@ -232,12 +258,14 @@ int nfbc_model_advance(const double *dv, const int *fi, const double *fd, const 
     return 0;
 }
 
-/* f_hat and clipped g_hat of the last equation at x (outputs of the controller). */
+/* f_hat and clipped g_hat of the last equation at x (outputs of the controller); returns 0, 1
+ * undefined, 3 descriptor refused. */
 int nfbc_model_last(const double *dv, const int *fi, const double *fd, const int *gi,
                     const double *gd, const double *theta, const double *x, double *fg)
 {
     model_t md;
-    model_unpack(dv, fi, fd, gi, gd, &md);
+    fg[0] = fg[1] = NAN;
+    if (model_unpack(dv, fi, fd, gi, gd, &md)) return 3;
     double fv = md.f_m, gv = md.g_m;
     if (md.has_f) fv = anfis_value(&md.fnet, x, theta);
     if (md.has_g) {
@@ -600,9 +628,24 @@ int nfbc_step(const void *const *kc, double *const *S, double *sc, double y, dou
     const double *sd = kc[6];
     const int *ao = si + I_COUNT;           /* array offsets */
     model_t md;
-    model_unpack(dv, fi, fd, gi, gd, &md);
+    if (model_unpack(dv, fi, fd, gi, gd, &md)) return STEP_BAIL;
     const int m = si[I_M], n = si[I_N], N = m + 1, np_ = si[I_NP];
+    /* every count within the buffers below, consistent with the model descriptor */
+    const int nfv = si[I_F_ID] ? md.fnet.R * md.fnet.nc : 0;
+    const int ngv = si[I_G_ID] ? md.gnet.R * md.gnet.nc : 0;
+    if (m != md.m || n != md.n || np_ < 1 || np_ > MAXP || si[I_NF] != nfv || nfv + ngv != np_
+        || si[I_F_ID] != md.has_f || si[I_G_ID] != md.has_g
+        || si[I_NACT] < 1 || si[I_NACT] > np_ || si[I_NR] < 1 || si[I_NR] > MAXN
+        || si[I_NW] < 1 || si[I_NW] > MAXN || si[I_NSUB] < 1 || si[I_NEXCITE] < 0)
+        return STEP_BAIL;
+    if (si[I_ACTIVE])
+        for (int i = 0; i < si[I_NACT]; ++i)
+            if (ao[A_COUNT + i] < 0 || ao[A_COUNT + i] >= np_) return STEP_BAIL;
     const double T = sd[D_T];
+    if (!(sc[C_K] >= 0.0 && sc[C_K] < 2147483647.0 && sc[C_KCHANGE] >= -1.0
+          && sc[C_KCHANGE] < 2147483647.0 && sc[C_IDQUIET] >= 0.0 && sc[C_IDQUIET] < 2147483647.0
+          && (sc[C_PHASE] == 0.0 || sc[C_PHASE] == 1.0) && sc[C_PDIM] >= 1.0 && sc[C_PDIM] <= MAXP))
+        return STEP_BAIL;                    /* scalars out of range (their int conversions too) */
     const int k = (int)sc[C_K], phase = (int)sc[C_PHASE];
     const int t_idx = k - si[I_NCOMM];
     const int tracking = phase == 1;
@@ -610,7 +653,7 @@ int nfbc_step(const void *const *kc, double *const *S, double *sc, double y, dou
     int k_change = (int)sc[C_KCHANGE];
     if (tracking && k_change >= 0 && k - k_change <= si[I_NRESTART]) return STEP_BAIL;
     const int pdim = tracking ? si[I_NACT] : np_;
-    if ((int)sc[C_PDIM] != pdim || np_ > MAXP || n > MAXN) return STEP_BAIL;
+    if ((int)sc[C_PDIM] != pdim) return STEP_BAIL;
 
     /* work copies: nothing in S changes unless the step succeeds */
     double xe[MAXN], theta[MAXP], wy[MAXN], wu[MAXN], wr[MAXN], K[MAXN], mem[MAXN + 1];

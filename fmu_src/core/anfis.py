@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import ControllerError, check
+from .limits import check_size
 
 __all__ = ["MembershipSet", "AnfisSpec", "Anfis", "bell"]
 
@@ -130,6 +131,12 @@ class AnfisSpec:
             sizes = {m.size for m in self.premises}
             check(len(sizes) == 1, "rules", self.rules,
                   "'paired' needs the same number of membership functions for every input")
+        # sizes before anything is built from them (a grid's rule table has prod(sizes) rows)
+        check_size("network", len(self.premises), "premises")
+        check_size("network", sum(m.size for m in self.premises) or 1, "memberships")
+        check_size("network", self.n_rules, "rules")
+        if self.order == 1:
+            check_size("network", len(self.consequent_signals), "consequent_signals")
 
     @property
     def scales(self) -> tuple[float, ...]:
@@ -143,7 +150,7 @@ class AnfisSpec:
             return 1
         if self.rules == "paired":
             return self.premises[0].size
-        return int(np.prod([m.size for m in self.premises]))
+        return math.prod(m.size for m in self.premises)
 
     @property
     def n_consequent(self) -> int:

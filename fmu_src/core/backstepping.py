@@ -45,6 +45,7 @@ import numpy as np
 from scipy.linalg import expm
 
 from .errors import check
+from .limits import check_size
 from .structure import Known
 
 __all__ = ["BacksteppingGains", "Backstepping"]
@@ -84,7 +85,8 @@ class BacksteppingGains:
             check(self.vsc_weights == "as_printed", "vsc_weights", self.vsc_weights,
                   "must be 'as_printed' or a tuple of non-negative weights")
         else:
-            check(len(self.vsc_weights) >= 1 and all(math.isfinite(w) and w >= 0 for w in self.vsc_weights),
+            check_size("vsc_weights", len(self.vsc_weights), "vsc_weights")
+            check(all(math.isfinite(w) and w >= 0 for w in self.vsc_weights),
                   "vsc_weights", self.vsc_weights, "must be non-negative and finite")
         check(math.isfinite(self.K0), "K0", self.K0, "must be finite")
         check(self.K_min <= self.K0 <= self.K_max, "K0", self.K0,

@@ -40,6 +40,7 @@ from pathlib import Path
 from .anfis import AnfisSpec, MembershipSet
 from .configs import _VECTORS, ControllerConfig
 from .errors import ConfigError
+from .limits import check_count
 from .structure import Identified, Known, PlantStructure
 
 __all__ = ["load_config", "parse_config"]
@@ -102,8 +103,7 @@ def parse_config(data: dict) -> ControllerConfig:
     st = data["structure"]
     _unknown("structure", st, {"m", "f", "g", "names", "as_printed"})
     m = st.get("m")
-    if not isinstance(m, int) or m < 2:
-        raise ConfigError(f"structure.m={m!r}: order must be an integer >= 2")
+    check_count("structure.m", m, "m")
     nets = data.get("networks", {})
     used = set()
     funcs = {}

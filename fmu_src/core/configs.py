@@ -25,13 +25,17 @@ from pathlib import Path
 
 from .anfis import AnfisSpec, MembershipSet
 from .errors import ConfigError, check
+from .limits import check_count, check_size
 from .rls import FORGETTING
 from .structure import Identified, Known, PlantStructure
 
 __all__ = ["ControllerConfig", "default_config", "paper_config", "flexible_joint_physical",
-           "DEFAULT_CONFIG_FILE"]
+           "DEFAULT_CONFIG_FILE", "INTEGER_PARAMETERS"]
 
 _VECTORS = ("L", "c", "mu", "Gamma", "sigma", "g_U")
+# the integer parameters (FMU Integer variables), each bounded by limits.BOUNDS[name]
+INTEGER_PARAMETERS = ("observer_substeps", "max_missing", "id_recover", "ref_order", "excitation_n",
+                      "excitation_seed")
 
 
 @dataclass(frozen=True)
@@ -117,6 +121,11 @@ class ControllerConfig:
 
     def __post_init__(self):
         m = self.structure.m
+        # counts first: nothing below may allocate by a count that is out of range
+        for name in INTEGER_PARAMETERS:
+            check_count(name, getattr(self, name))
+        if not isinstance(self.vsc_weights, str):
+            check_size("vsc_weights", len(self.vsc_weights), "vsc_weights")
         check(math.isfinite(self.T) and self.T > 0, "T", self.T, "sample period must be > 0")
         check(self.id_data in ("filter", "observer"), "id_data", self.id_data,
               "must be 'filter' or 'observer'")
@@ -138,17 +147,8 @@ class ControllerConfig:
         check(self.ref_source in ("internal", "external"), "ref_source", self.ref_source,
               "must be 'internal' or 'external'")
         check(self.u_max > 0, "u_max", self.u_max, "output limit must be > 0 (inf: none)")
-        check(isinstance(self.excitation_seed, int) and not isinstance(self.excitation_seed, bool)
-              and self.excitation_seed >= 0, "excitation_seed", self.excitation_seed,
-              "must be an integer >= 0")
         for name in ("commissioning_time", "settle_time"):
             check(math.isfinite(getattr(self, name)), name, getattr(self, name), "must be finite")
-        check(isinstance(self.observer_substeps, int), "observer_substeps", self.observer_substeps,
-              "must be an integer")
-        for name in ("max_missing", "id_recover"):
-            v = getattr(self, name)
-            check(isinstance(v, int) and not isinstance(v, bool) and v >= 0, name, v,
-                  "must be an integer >= 0")
         check(math.isfinite(self.stuck_time) and self.stuck_time > 0, "stuck_time", self.stuck_time,
               "must be > 0")
         check(math.isfinite(self.stuck_motion) and self.stuck_motion > 0, "stuck_motion",

@@ -19,6 +19,7 @@ import math
 import numpy as np
 
 from .errors import check
+from .limits import check_count
 
 __all__ = ["Excitation"]
 
@@ -32,7 +33,8 @@ class Excitation:
         check(math.isfinite(rms) and rms >= 0, "excitation_rms", rms, "must be >= 0")
         check(0 < omega_min <= omega_max and math.isfinite(omega_max), "excitation_omega",
               (omega_min, omega_max), "needs 0 < omega_min <= omega_max")
-        check(isinstance(n, int) and n >= 1, "excitation_n", n, "must be an integer >= 1")
+        check_count("excitation_n", n)
+        check_count("excitation_seed", seed)
         check(math.isfinite(bias_amplitude), "bias_amplitude", bias_amplitude, "must be finite")
         check(math.isfinite(bias_period) and bias_period > 0, "bias_period", bias_period, "must be > 0")
         check(math.isfinite(taper) and taper >= 0, "excitation_taper", taper, "must be >= 0")

@@ -84,11 +84,17 @@ def _pack_anfis(net) -> tuple[np.ndarray, np.ndarray]:
     return np.array(ints, dtype=np.intc), np.array(dbl, dtype=float)
 
 
+# The kernel's capacities: its fixed buffers (MAXN, MAXR, MAXP in _kernel.c). A configuration
+# beyond them is never handed to the kernel (KernelModel.applies, FastStep.applies); the kernel
+# checks them again and declines.
+MAXN, MAXR, MAXP = 16, 256, 64
+
+
 def _fits(net) -> bool:
     """Whether a network fits the kernel's fixed buffers (MAXR, MAXN in _kernel.c)."""
     spec = net.spec
-    return (net.n_rules <= 256 and spec.n_consequent <= 16 and len(spec.premises) <= 16
-            and sum(m.size for m in spec.premises) <= 256)
+    return (net.n_rules <= MAXR and spec.n_consequent <= MAXN and len(spec.premises) <= MAXN
+            and sum(m.size for m in spec.premises) <= MAXR)
 
 
 class KernelModel:
@@ -123,27 +129,51 @@ class KernelModel:
         self._ptrs = (self.dv.ctypes.data, self.fi.ctypes.data, self.fd.ctypes.data,
                       self.gi.ctypes.data, self.gd.ctypes.data)
         self._fg = np.zeros(2)
+        self.m, self.n = m, len(gains)
+        self.n_theta = model.n_params
+
+    @staticmethod
+    def _refused(rc: int) -> int:
+        if rc == 3:        # never for a descriptor built here: applies() checked the sizes
+            raise RuntimeError("compiled kernel: model descriptor refused (sizes out of range)")
+        return rc
 
     @staticmethod
     def applies(structure, models) -> bool:
         """True for a known chain whose only identified equation is the last one."""
         return (structure.is_known_chain() and len(models) == 1 and models[0].i == structure.m
-                and structure.m <= 15
+                and 2 <= structure.m <= MAXN - 1
                 and all(_fits(net) for net in (models[0].f_net, models[0].g_net) if net is not None))
+
+    def _check(self, theta: np.ndarray, x: np.ndarray, n_x: int) -> None:
+        """The buffers the kernel reads (theta) and reads or writes (x) have its sizes."""
+        for name, a, n in (("theta", theta, self.n_theta), ("state", x, n_x)):
+            if not (isinstance(a, np.ndarray) and a.dtype == np.float64 and a.flags.c_contiguous
+                    and a.shape == (n,)):
+                raise ValueError(f"kernel: {name} must be a contiguous float64 array of shape "
+                                 f"({n},), not {getattr(a, 'dtype', type(a))} "
+                                 f"{getattr(a, 'shape', '')}")
 
     def observer_advance(self, theta: np.ndarray, xe: np.ndarray, y_prev: float, y_now: float,
                          u: float, T: float, nsub: int, open_loop: bool = False) -> int:
         """Integrate the observer state ``xe`` in place (``open_loop``: no output injection);
         0 ok, 1 undefined model, 2 non-finite."""
-        return self.lib.nfbc_observer_advance(*self._ptrs, theta.ctypes.data, xe.ctypes.data,
-                                              y_prev, y_now, u, T, nsub, int(open_loop))
+        self._check(theta, xe, self.n)
+        return self._refused(self.lib.nfbc_observer_advance(
+            *self._ptrs, theta.ctypes.data, xe.ctypes.data, y_prev, y_now, u, T, nsub,
+            int(open_loop)))
 
     def model_advance(self, theta: np.ndarray, xi: np.ndarray, u: float, T: float, nsub: int) -> int:
-        return self.lib.nfbc_model_advance(*self._ptrs, theta.ctypes.data, xi.ctypes.data, u, T, nsub)
+        self._check(theta, xi, self.m)
+        return self._refused(self.lib.nfbc_model_advance(
+            *self._ptrs, theta.ctypes.data, xi.ctypes.data, u, T, nsub))
 
     def last(self, theta: np.ndarray, x: np.ndarray) -> tuple[float, float]:
         """``(f_hat_m(x), g_hat_m(x))`` (g clipped to its bounds)."""
-        self.lib.nfbc_model_last(*self._ptrs, theta.ctypes.data, x.ctypes.data, self._fg.ctypes.data)
+        x = np.ascontiguousarray(x, dtype=float)      # read only: a copy is as good
+        self._check(theta, x[:self.m] if x.ndim == 1 else x, self.m)
+        self._refused(self.lib.nfbc_model_last(*self._ptrs, theta.ctypes.data, x.ctypes.data,
+                                               self._fg.ctypes.data))
         return float(self._fg[0]), float(self._fg[1])
 
 
@@ -266,10 +296,14 @@ class FastStep:
     def applies(ctrl) -> bool:
         """Configurations the one-call step covers (others run the numpy path every sample)."""
         cfg, bs = ctrl.config, ctrl.backstepping
+        act = ctrl.active[0] if ctrl.active else None
         return (ctrl.kernel is not None and ctrl.exact is None and bs.analytic
                 and bs.const_w is not None and (ctrl.C is not None or not cfg.identify)
-                and len(ctrl.models) == 1 and ctrl.models[0].n_params <= 64
-                and ctrl.n_excite <= ctrl.n_comm)
+                and len(ctrl.models) == 1 and 1 <= ctrl.models[0].n_params <= MAXP
+                and (act is None or 1 <= len(act) <= ctrl.models[0].n_params)
+                and ctrl.observer.n <= MAXN and ctrl.m + 1 <= MAXN
+                and 1 <= cfg.ref_order <= MAXN and 1 <= ctrl.n_w <= MAXN
+                and 0 <= ctrl.n_excite <= ctrl.n_comm)
 
     def _arrays(self, state):
         return (state.xe, state.theta[0], state.P[0], state.wy, state.wu, state.wr, state.K,

@@ -36,6 +36,7 @@ from typing import Callable
 import numpy as np
 
 from .errors import ConfigError, ControllerError, check
+from .limits import check_count
 
 __all__ = ["Observer", "hurwitz_roots"]
 
@@ -80,7 +81,7 @@ class Observer:
         check(L.shape == (n,), "L", tuple(L),
               f"needs {n} gains with extended={extended} ({'m + 1' if extended else 'm'}, m={m})")
         check(bool(np.all(np.isfinite(L))), "L", tuple(L), "must be finite")
-        check(isinstance(substeps, int) and substeps >= 1, "observer_substeps", substeps, "must be an integer >= 1")
+        check_count("observer_substeps", substeps)
         ok, roots = hurwitz_roots(L)
         if not ok and not as_printed:
             raise ConfigError(

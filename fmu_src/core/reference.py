@@ -20,6 +20,7 @@ import numpy as np
 from scipy.linalg import expm
 
 from .errors import check
+from .limits import check_count
 
 __all__ = ["Reference"]
 
@@ -45,7 +46,7 @@ class Reference:
 
     def __init__(self, order: int, pole: float, gain: float, amplitude: float, period: float,
                  T: float, n_derivatives: int):
-        check(isinstance(order, int) and order >= 1, "ref_order", order, "must be an integer >= 1")
+        check_count("ref_order", order)
         check(math.isfinite(pole) and pole > 0, "ref_pole", pole, "must be > 0")
         check(math.isfinite(gain) and gain != 0, "ref_gain", gain, "must be finite and non-zero")
         check(math.isfinite(amplitude), "ref_amplitude", amplitude, "must be finite")

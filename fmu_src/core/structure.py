@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 from .anfis import AnfisSpec
 from .errors import ConfigError, check
+from .limits import check_count, check_size
 
 __all__ = ["Known", "Identified", "PlantStructure"]
 
@@ -89,7 +90,7 @@ class PlantStructure:
     names: tuple[str, ...] = ()
 
     def __post_init__(self):
-        check(isinstance(self.m, int) and self.m >= 2, "m", self.m, "order must be an integer >= 2")
+        check_count("m", self.m)
         check(len(self.f) == self.m, "f", len(self.f), f"needs one entry per state (m={self.m})")
         check(len(self.g) == self.m, "g", len(self.g), f"needs one entry per state (m={self.m})")
         for kind, funcs in (("f", self.f), ("g", self.g)):
@@ -115,6 +116,11 @@ class PlantStructure:
                                   f"strict-feedback form lets {kind}{i} depend on x1..x{i} only")
         if self.names:
             check(len(self.names) == self.m, "names", self.names, "needs one name per state")
+        for i in range(1, self.m + 1):
+            nets = [fn.anfis for fn in (self.f[i - 1], self.g[i - 1]) if isinstance(fn, Identified)]
+            if nets:
+                check_size(f"equation {i} (f{i}, g{i})", sum(a.n_params for a in nets),
+                           "parameters")
 
     def is_known_chain(self) -> bool:
         """True when every ``f_i, g_i`` with ``i < m`` is a known constant (normal-form-like chain).

@@ -121,3 +121,78 @@ def test_paper_configuration_validates_only_as_printed():
     assert cfg.as_printed and cfg.L == (10.0, 10.0, 20.0, 20.0)
     with pytest.raises(ConfigError, match="Hurwitz"):
         Controller(cfg.with_parameters({"as_printed": False}))
+
+
+# ---- bounds of the counts (fmu_src/core/limits.py) -------------------------------------------
+@pytest.mark.parametrize("name", ["observer_substeps", "max_missing", "id_recover", "ref_order",
+                                  "excitation_n", "excitation_seed"])
+def test_every_integer_parameter_is_refused_above_its_bound_with_the_reason(name):
+    from fmu_src.core.limits import BOUNDS
+
+    b = BOUNDS[name]
+    Controller(default_config().with_parameters({name: b.hi}))        # the bound itself is valid
+    for value in (b.hi + 1, 10**12, b.lo - 1):
+        with pytest.raises(ConfigError) as info:
+            default_config().with_parameters({name: value})
+        assert f"{name}={value}: must be an integer in [{b.lo}, {b.hi}] ({b.reason})" \
+            == str(info.value)
+
+
+def test_every_integer_field_of_the_configuration_is_bounded():
+    from dataclasses import fields
+
+    from fmu_src.core.configs import INTEGER_PARAMETERS, ControllerConfig
+    from fmu_src.core.limits import BOUNDS
+
+    d = default_config()
+    ints = {f.name for f in fields(ControllerConfig)
+            if isinstance(getattr(d, f.name), int) and not isinstance(getattr(d, f.name), bool)}
+    assert ints == set(INTEGER_PARAMETERS) and ints <= set(BOUNDS)
+
+
+def test_a_huge_reference_order_is_refused_before_anything_is_allocated():
+    """ref_order = 10^5 once asked for a 10^5 x 10^5 matrix exponential (74 GiB)."""
+    import time
+
+    t0 = time.perf_counter()
+    with pytest.raises(ConfigError, match=r"ref_order=100000: must be an integer in \[1, 16\]"):
+        default_config().with_parameters({"ref_order": 100_000})
+    assert time.perf_counter() - t0 < 0.5
+
+
+@pytest.mark.parametrize("n,ok", [(16, True), (17, False), (1000, False)])
+def test_vsc_weight_count_is_bounded(n, ok):
+    from dataclasses import replace
+
+    if ok:
+        Controller(replace(default_config(), vsc_weights=(0.5,) * n))
+    else:
+        with pytest.raises(ConfigError, match=f"vsc_weights has {n} vsc weights: must have "
+                                              "between 1 and 16"):
+            replace(default_config(), vsc_weights=(0.5,) * n)
+
+
+def test_structure_order_and_network_sizes_are_bounded():
+    prem = MembershipSet(1, (0.0,), (1.0,), (2.0,))
+    net = AnfisSpec(premises=(prem,), consequent_signals=(1,))
+    f = lambda m: (Known(0.0),) * (m - 1) + (Identified(net),)      # noqa: E731
+    g = lambda m: (Known(1.0),) * (m - 1) + (Identified(net, 1.0, 0.5, 2.0),)   # noqa: E731
+    PlantStructure(m=15, f=f(15), g=g(15))
+    with pytest.raises(ConfigError, match=r"m=16: must be an integer in \[2, 15\]"):
+        PlantStructure(m=16, f=f(16), g=g(16))
+    with pytest.raises(ConfigError, match="network has 16 consequent signals: must have between "
+                                          "0 and 15"):
+        AnfisSpec(premises=(prem,), consequent_signals=tuple(range(1, 17)))
+    twenty = (0.0,) * 20, (1.0,) * 20, (2.0,) * 20
+    with pytest.raises(ConfigError, match="network has 400 rules: must have between 1 and 256"):
+        AnfisSpec(premises=(MembershipSet(1, *twenty), MembershipSet(2, *twenty)))
+    with pytest.raises(ConfigError, match="network has 300 memberships: must have between 1 and "
+                                          "256"):
+        AnfisSpec(premises=(MembershipSet(1, (0.0,) * 300, (1.0,) * 300, (2.0,) * 300),))
+    with pytest.raises(ConfigError, match="network has 16 premises"):
+        AnfisSpec(premises=(prem,) * 16)
+    big = AnfisSpec(premises=(MembershipSet(1, (0.0,) * 100, (1.0,) * 100, (2.0,) * 100),),
+                    consequent_signals=(1, 2))     # 300 parameters in one equation
+    with pytest.raises(ConfigError, match="equation 2 .* has 300 parameters: must have between 1 "
+                                          "and 256"):
+        PlantStructure(m=2, f=(Known(0.0), Identified(big)), g=(Known(1.0), Known(1.0)))

@@ -63,7 +63,8 @@ def _base():
      or d["structure"].update(f=[0.0, "alpha", "alpha"]), "f2 input='x3': strict-feedback form lets f2 depend on x1..x2 only"),
     (lambda d: d["networks"]["beta"].pop("lower") and d["networks"]["beta"].pop("upper"), "g3 bounds=(-inf, inf): must not contain 0"),
     (lambda d: d["parameters"].update(colour="red"), "parameters: unknown key(s) colour"),
-    (lambda d: d["structure"].update(m=1), "structure.m=1: order must be an integer >= 2"),
+    (lambda d: d["structure"].update(m=1), "structure.m=1: must be an integer in [2, 15]"),
+    (lambda d: d["structure"].update(m=16), "structure.m=16: must be an integer in [2, 15]"),
 ])
 def test_inconsistent_configurations_are_refused_with_the_reason(edit, needle):
     d = _base()

@@ -178,16 +178,44 @@ def test_kernel_eigenvalue_clipping_equals_numpy(n):
         np.testing.assert_allclose(Qi.T @ got @ Qi, np.diag(w[inside]), rtol=0, atol=2 * bound)
 
 
-def test_networks_beyond_the_kernel_buffers_are_left_to_numpy():
-    """17 x 17 = 289 grid rules exceed the kernel's 256: the kernel declines the network."""
+def test_networks_beyond_the_bounds_are_refused_before_the_kernel():
+    """17 x 17 = 289 grid rules exceed the design bound (256, the kernel's MAXR too): refused by
+    the configuration, naming the bound, before any rule table is built."""
     from fmu_src.core.anfis import Anfis, AnfisSpec, MembershipSet
+    from fmu_src.core.errors import ConfigError
 
-    def net(n):
+    def spec(n):
         ms = MembershipSet(1, tuple(float(j) for j in range(n)), (1.0,) * n, (2.0,) * n)
         ms2 = MembershipSet(2, tuple(float(j) for j in range(n)), (1.0,) * n, (2.0,) * n)
-        return Anfis(AnfisSpec(premises=(ms, ms2), consequent_signals=(1,)))
-    assert kernel._fits(net(16))              # 256 rules
-    assert not kernel._fits(net(17))          # 289 rules
+        return AnfisSpec(premises=(ms, ms2), consequent_signals=(1,))
+    assert kernel._fits(Anfis(spec(16)))          # 256 rules
+    with pytest.raises(ConfigError, match=r"network has 289 rules: must have between 1 and 256"):
+        spec(17)
+    with pytest.raises(ConfigError, match=r"network has 12960000 rules"):   # never built
+        AnfisSpec(premises=tuple(MembershipSet(s, (0.0,) * 60, (1.0,) * 60, (2.0,) * 60)
+                                 for s in range(1, 5)))
+
+
+@needs_kernel
+def test_more_parameters_than_the_one_call_step_holds_take_the_numpy_step():
+    """65..256 consequent parameters are valid but exceed the one-call step's MAXP = 64: that
+    controller has no FastStep (its observer still runs in the kernel) and steps like numpy."""
+    cfg = default_config()
+    s = cfg.structure
+    from dataclasses import replace
+    f_m = s.f[-1]
+    prem = f_m.anfis.premises[0]
+    n = 14          # 14 rules x 5 consequents = 70 parameters of f4, + g4's
+    wide = replace(prem, centers=tuple(np.linspace(-2, 2, n)), widths=(0.3,) * n,
+                   exponents=(2.0,) * n)
+    f4 = replace(f_m, anfis=replace(f_m.anfis, premises=(wide,)))
+    cfg = replace(cfg, structure=replace(s, f=(*s.f[:-1], f4)))
+    fast, ref = Controller(cfg), Controller(cfg, use_kernel=False)
+    assert fast.models[0].n_params > kernel.MAXP and fast.fast is None and fast.kernel is not None
+    sf, sr = fast.initial_state(), ref.initial_state()
+    for y in REFERENCE["b_y"][:20]:
+        uf, ur = fast.step(sf, float(y)), ref.step(sr, float(y))
+        assert uf == pytest.approx(ur, rel=1e-12, abs=1e-14)
 
 
 @needs_kernel
@@ -225,3 +253,54 @@ def test_kernel_flags_do_not_change_the_bits(tmp_path, monkeypatch):
         state = ctrl.initial_state()
         return [ctrl.step(state, float(y)) for y in REFERENCE["b_y"][:1500]]
     assert controls(kernel._bind(ctypes.CDLL(str(out)))) == controls(lib)
+
+
+# ---- the kernel checks the sizes it is given against its buffers --------------------------------
+@needs_kernel
+@pytest.mark.parametrize("name,value", [("n_ref", 20), ("n_ref", 17), ("n_w", 17), ("n_w", 0),
+                                        ("n_params", 65), ("m", 16), ("n", 17), ("nsub", 0),
+                                        ("n_act", 65), ("nf", 3)])
+def test_the_one_call_step_declines_sizes_beyond_its_buffers(name, value):
+    """Whatever the descriptor says, the kernel writes nothing beyond its buffers: it declines
+    (the step is the numpy path's, the state untouched). ref_order = 20 once wrote 160 bytes past
+    a 16-double stack buffer."""
+    ctrl = Controller(default_config())
+    state = ctrl.initial_state()
+    for y in REFERENCE["b_y"][:1100]:
+        ctrl.step(state, float(y))
+    y = float(REFERENCE["b_y"][1100])
+    assert ctrl.fast.step(state.copy(), y, 0.0) is not None      # the unchanged descriptor runs
+    ctrl.fast.si[kernel._INTS.index(name)] = value
+    before = state.to_bytes()
+    assert ctrl.fast.step(state, y, 0.0) is None
+    assert state.to_bytes() == before
+
+
+@needs_kernel
+def test_the_model_functions_refuse_a_descriptor_beyond_their_buffers():
+    cfg = default_config()
+    ctrl = Controller(cfg, use_kernel=False)
+    km = kernel.KernelModel(lib, cfg.structure, ctrl.models[0], ctrl.observer.gain,
+                            ctrl.observer.jac_inv)
+    theta, xe = ctrl.models[0].theta0.copy(), np.zeros(ctrl.observer.n)
+    assert km.observer_advance(theta, xe, 0.0, 0.0, 0.0, cfg.T, 4) == 0
+    for where, index, value in (("dv", 0, 16.0), ("dv", 1, 7.0), ("fi", 0, 17), ("fi", 1, 257),
+                                ("fi", 4, 9), ("fi", 5, 300)):   # m, n, premises, rules, signal, sizes
+        arr = getattr(km, where)
+        saved = arr[index]
+        arr[index] = value
+        try:
+            with pytest.raises(RuntimeError, match="descriptor refused"):
+                km.observer_advance(theta, xe, 0.0, 0.0, 0.0, cfg.T, 4)
+            with pytest.raises(RuntimeError, match="descriptor refused"):
+                km.model_advance(theta, xe[:4].copy(), 0.0, cfg.T, 4)
+            with pytest.raises(RuntimeError, match="descriptor refused"):
+                km.last(theta, xe)
+        finally:
+            arr[index] = saved
+    with pytest.raises(ValueError, match=r"theta must be a contiguous float64 array of shape"):
+        km.observer_advance(theta[:-1].copy(), xe, 0.0, 0.0, 0.0, cfg.T, 4)
+    with pytest.raises(ValueError, match=r"state must be a contiguous float64 array of shape"):
+        km.observer_advance(theta, np.zeros(3), 0.0, 0.0, 0.0, cfg.T, 4)
+    P = np.eye(65)
+    assert lib.nfbc_clip_eigenvalues(P.ctypes.data, 65, 0.01, 1e4) == 1

@@ -133,3 +133,19 @@ def test_recorder_rows_with_the_fallback_equal_the_compiled_ones(tmp_path, monke
     assert write(tmp_path / "python") == compiled
     assert compiled.count("\n") == 131
     assert compiled.split("\n")[1].split(",") == [repr(v) for v in data[0]]
+
+
+@needs_formatter
+def test_the_formatter_refuses_buffers_smaller_than_the_rows():
+    import ctypes
+
+    fn = recorder._compiled_formatter()
+    values = array("d", [1.0, -2.5e-300, 3.0, 4.0])
+    address, n = values.buffer_info()
+    out = ctypes.create_string_buffer(2 * (25 * 2 + 1))
+    assert fn(address, n, 2, 2, out, len(out)) == len("1.0,-2.5e-300\n3.0,4.0\n")
+    assert fn(address, n, 3, 2, out, len(out)) == -1          # more rows than values
+    assert fn(address, n, 2, 2, out, len(out) - 1) == -1      # a buffer too short for the worst
+    assert fn(address, n, 2, 0, out, len(out)) == -1
+    assert fn(address, n, -1, 2, out, len(out)) == -1
+    assert fn(address, n, 2, 2**62, out, len(out)) == -1      # sizes that overflow

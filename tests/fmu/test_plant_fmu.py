@@ -267,14 +267,20 @@ def test_invalid_parameter_fails_initialization_with_a_logged_message(instantiat
     assert f"{name}={value!r}" in message and rule in message, message
 
 
-def test_invalid_substeps_fails_initialization(instantiate):
-    inst = instantiate("plant")
+@pytest.mark.parametrize("bad", [0, 100_001, 2**31 - 1])
+def test_invalid_substeps_fails_initialization(instantiate, bad):
+    inst = instantiate("plant", name=f"substeps_{bad}")
     inst.fmu.setupExperiment(startTime=0.0)
     inst.fmu.enterInitializationMode()
-    inst.fmu.setInteger([inst.vr["substeps"]], [0])
+    inst.fmu.setInteger([inst.vr["substeps"]], [bad])
     with pytest.raises(FMICallException):
         inst.fmu.exitInitializationMode()
-    assert "substeps=0" in inst.messages(FMI2_ERROR)
+    assert f"substeps={bad}: must be an integer in [1, 100000]" in inst.messages(FMI2_ERROR)
+
+
+def test_substeps_range_is_in_the_model_description(unzipped):
+    var = next(v for v in unzipped["plant"][1].modelVariables if v.name == "substeps")
+    assert (var.min, var.max) == ("1", "100000")
 
 
 @pytest.mark.parametrize("bad", [math.nan, math.inf])

@@ -221,3 +221,26 @@ def test_native_compile_to_reports_a_compiler_error(tmp_path, monkeypatch):
         native.compile_to(src, tmp_path / "broken.so")
     assert not list(tmp_path.glob("broken.so*"))  # no partial output left
     assert native.load(src) is None
+
+
+@needs_library
+@pytest.mark.parametrize("function,n_c,n_x", [("nfbc_flexible_joint_step", 9, 4),
+                                              ("nfbc_dc_motor_arm_step", 6, 3)])
+def test_the_c_steps_refuse_buffers_that_are_not_their_sizes(function, n_c, n_x):
+    import ctypes
+
+    fn = getattr(_native.library(), function)
+    c = (ctypes.c_double * 16)(*([1.0] * 16))
+    x = (ctypes.c_double * 16)(*([0.5] * 16))
+    assert fn(c, n_c, x, n_x, 0.0, 0.01, 2) == 0
+    before = list(x)
+    for args in ((n_c + 1, n_x, 2), (n_c, n_x + 1, 2), (n_c - 1, n_x, 2), (n_c, n_x, 0),
+                 (n_c, n_x, -5)):
+        assert fn(c, args[0], x, args[1], 0.0, 0.01, args[2]) == 1
+        assert list(x) == before
+
+
+def test_plant_fmu_substeps_are_bounded():
+    from plant_model.plant_slave import MAX_SUBSTEPS, SUBSTEPS_RULE
+
+    assert MAX_SUBSTEPS == 100_000 and "[1, 100000]" in SUBSTEPS_RULE
