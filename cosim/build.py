@@ -224,9 +224,9 @@ def _stage(spec: FmuSpec, staging: Path) -> tuple[Path, list[Path]]:
             print(f"build: compiled kernel skipped ({exc}); the FMU uses its numpy path")
     plant_src = staging / "plant_model" / "_plant.c"
     if plant_src.is_file():  # ship the plants' compiled RK4 steps (optional: Python otherwise)
-        from fmu_src.native import compile_to
+        from fmu_src.native import CFLAGS, compile_to
         try:
-            compile_to(plant_src, plant_src.with_suffix(".so"))
+            compile_to(plant_src, plant_src.with_suffix(".so"), CFLAGS)
         except Exception as exc:  # noqa: BLE001 - no compiler: the FMU runs its Python steps
             print(f"build: compiled plant steps skipped ({_one_line(exc)}); {spec.model} uses "
                   "its Python steps")

@@ -4,15 +4,30 @@ A module with a C twin of its hot loop (``plant_model/_plant.c``, ...) calls :fu
 falls back to its Python reference code when it returns ``None``. Lookup order:
 
 1. ``prebuilt`` (the ``.so`` that ``cosim/build.py`` ships next to the source in an FMU), if it
-   exists and loads;
-2. ``${XDG_CACHE_HOME:-~/.cache}/nfbc/<stem>-<sha256[:16] of the source and flags>.so``, compiled there on
-   first use (``$CC``, default ``cc``, with :data:`CFLAGS`); written to a pid-suffixed temporary
-   file and renamed into place, so concurrent processes never load a half-written library;
+   was built from this source with these flags and loads;
+2. ``${XDG_CACHE_HOME:-~/.cache}/nfbc/<stem>-<build id>.so``, compiled there on first use
+   (``$CC``, default ``cc``, with :func:`build_flags`); written to a pid-suffixed temporary file
+   and renamed into place, so concurrent processes never load a half-written library;
 3. if the cache directory is not writable, a fresh ``tempfile.mkdtemp`` directory.
+
+Build id: every library is compiled with ``-DNFBC_BUILD_ID="<id>"`` and a one-line translation
+unit that defines ``const char nfbc_build_id[] = "nfbc-build-id=" NFBC_BUILD_ID;``, ``<id>`` being
+:func:`build_id` (the sha256 of the source and the flags). A library is used only when it holds
+the id of the source beside it and the flags of this process: the file is searched for the id
+before it is loaded (a stale library is never even loaded), and the symbol is compared after. A
+stale prebuilt library (an FMU unpacked over an older one, a source edited after the build) or a
+cached one that is not what its name says is refused, and the library compiled afresh; without a
+compiler, the Python reference runs.
 
 ``None`` when ``NFBC_KERNEL=0``, when there is no working compiler, or when the library does not
 load. The flags forbid floating-point contraction and fast-math, so that C code written with the
 same operation order as its Python reference gives bit-identical results.
+
+Sanitizers: with ``NFBC_SANITIZE=1`` (``make sanitize``) every library is built with
+AddressSanitizer and UndefinedBehaviorSanitizer (:data:`SANITIZE_FLAGS`; other build ids, so
+other cache entries; prebuilt libraries are refused), and a library that cannot be built or loaded
+is an error instead of a silent fall back to Python: a sanitizer run that ran no C would prove
+nothing. The interpreter must have the ASan runtime preloaded (the make target does it).
 """
 from __future__ import annotations
 
@@ -24,11 +39,16 @@ import subprocess
 import tempfile
 from pathlib import Path
 
-__all__ = ["CFLAGS", "enabled", "cache_path", "compile_to", "load"]
+__all__ = ["CFLAGS", "SANITIZE_FLAGS", "enabled", "sanitizing", "build_flags", "build_id",
+           "cache_path", "compile_to", "load", "loaded_build_id"]
 
 # -O3 vectorises element-wise loops only: without contraction and fast-math no sum is reordered, so
 # the results are those of -O2 (the kernel's 26 x 26 eigenvalue clipping runs 19 % faster).
 CFLAGS: tuple[str, ...] = ("-O3", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math")
+# Every report aborts the process (UBSan too: no recovery), with a stack trace (-g, frame pointers).
+SANITIZE_FLAGS: tuple[str, ...] = ("-fsanitize=address,undefined", "-fno-sanitize-recover=all",
+                                   "-fno-omit-frame-pointer", "-g")
+_STAMP = "nfbc-build-id="
 
 
 def enabled() -> bool:
@@ -41,8 +61,32 @@ def enabled() -> bool:
     return os.environ.get("NFBC_KERNEL", "1") != "0"
 
 
+def sanitizing() -> bool:
+    """Whether libraries are built with the sanitizers (``NFBC_SANITIZE=1``)."""
+    return os.environ.get("NFBC_SANITIZE", "0") == "1"
+
+
+def build_flags() -> tuple[str, ...]:
+    """The compiler flags of this process: :data:`CFLAGS`, and :data:`SANITIZE_FLAGS` when
+    :func:`sanitizing`."""
+    return CFLAGS + (SANITIZE_FLAGS if sanitizing() else ())
+
+
+def build_id(source: Path, flags: tuple[str, ...] | None = None) -> str:
+    """The id a library of ``source`` built with ``flags`` (default :func:`build_flags`) carries:
+    the first 16 hex digits of the sha256 of the source and the flags.
+
+    Raises
+    ------
+    OSError
+        The source cannot be read.
+    """
+    flags = build_flags() if flags is None else tuple(flags)
+    return hashlib.sha256(Path(source).read_bytes() + " ".join(flags).encode()).hexdigest()[:16]
+
+
 def cache_path(source: Path) -> Path:
-    """Where the cached library of ``source`` lives (keyed by the source's content).
+    """Where the cached library of ``source`` lives (keyed by its build id).
 
     Parameters
     ----------
@@ -52,17 +96,15 @@ def cache_path(source: Path) -> Path:
     Returns
     -------
     Path
-        ``${XDG_CACHE_HOME:-~/.cache}/nfbc/<stem>-<sha256[:16]>.so``, the hash of the source and
-        the compiler flags.
+        ``${XDG_CACHE_HOME:-~/.cache}/nfbc/<stem>-<build id>.so``.
     """
     source = Path(source)
-    digest = hashlib.sha256(source.read_bytes() + " ".join(CFLAGS).encode()).hexdigest()[:16]
     base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "nfbc" / f"{source.stem}-{digest}.so"
+    return Path(base) / "nfbc" / f"{source.stem}-{build_id(source)}.so"
 
 
-def compile_to(source: Path, out: Path) -> Path:
-    """Compile the C file ``source`` into the shared library ``out``.
+def compile_to(source: Path, out: Path, flags: tuple[str, ...] | None = None) -> Path:
+    """Compile the C file ``source`` into the shared library ``out``, with its build id.
 
     Parameters
     ----------
@@ -71,6 +113,8 @@ def compile_to(source: Path, out: Path) -> Path:
     out : Path
         The library to write; its directory is created. Written atomically (a pid-suffixed
         temporary file renamed into place).
+    flags : tuple of str, optional
+        Compiler flags (default :func:`build_flags`; ``cosim/build.py`` ships :data:`CFLAGS`).
 
     Returns
     -------
@@ -85,23 +129,46 @@ def compile_to(source: Path, out: Path) -> Path:
         The compiler failed (its messages are in ``stderr``).
     """
     source, out = Path(source), Path(out)
+    flags = build_flags() if flags is None else tuple(flags)
+    ident = build_id(source, flags)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f"{out.name}.{os.getpid()}.tmp")
     cc = os.environ.get("CC") or "cc"
+    stamp = f'const char nfbc_build_id[] = "{_STAMP}" NFBC_BUILD_ID;\n'.encode()
     try:
-        subprocess.run([cc, *CFLAGS, "-o", str(tmp), str(source), "-lm"], check=True,
-                       capture_output=True)
+        subprocess.run([cc, *flags, f'-DNFBC_BUILD_ID="{ident}"', "-o", str(tmp), str(source),
+                        "-x", "c", "-", "-x", "none", "-lm"],
+                       input=stamp, check=True, capture_output=True)
         os.replace(tmp, out)
     finally:
         tmp.unlink(missing_ok=True)
     return out
 
 
-def _open(path: Path) -> ctypes.CDLL | None:
+def loaded_build_id(lib: ctypes.CDLL) -> str | None:
+    """The build id a loaded library carries (its ``nfbc_build_id``), or None (none, or not one
+    of ours)."""
     try:
-        return ctypes.CDLL(str(path))
+        first = ctypes.c_char.in_dll(lib, "nfbc_build_id")
+    except ValueError:
+        return None
+    n = len(_STAMP) + 16
+    text = ctypes.string_at(ctypes.addressof(first), n + 1)     # the stamp's length and its NUL
+    if not (text.startswith(_STAMP.encode()) and text.endswith(b"\0")):
+        return None
+    return text[len(_STAMP):n].decode("ascii", "replace")
+
+
+def _open(path: Path, ident: str) -> ctypes.CDLL | None:
+    """``path`` loaded if it carries build id ``ident`` (searched in the file before loading it,
+    compared with its symbol after); None otherwise."""
+    try:
+        if f"{_STAMP}{ident}\0".encode() not in Path(path).read_bytes():
+            return None                       # stale, foreign or damaged: never loaded
+        lib = ctypes.CDLL(str(path))
     except OSError:
         return None
+    return lib if loaded_build_id(lib) == ident else None
 
 
 def load(source: Path, prebuilt: Path | None = None) -> ctypes.CDLL | None:
@@ -112,32 +179,45 @@ def load(source: Path, prebuilt: Path | None = None) -> ctypes.CDLL | None:
     source : Path
         The C source file.
     prebuilt : Path, optional
-        A library shipped next to the source, tried first. It is trusted to match the source
-        (``cosim/build.py`` compiles it from the bundled source).
+        A library shipped next to the source, tried first; used only if it carries the build
+        id of ``source`` and the flags of this process.
 
     Returns
     -------
     ctypes.CDLL or None
         ``None`` with ``NFBC_KERNEL=0``, or when neither the prebuilt library, the cached one,
         nor a fresh compilation can be loaded.
+
+    Raises
+    ------
+    RuntimeError
+        With ``NFBC_SANITIZE=1``, when no library can be built and loaded (instead of None).
     """
     if not enabled():
         return None
-    if prebuilt is not None and Path(prebuilt).is_file():
-        lib = _open(prebuilt)
-        if lib is not None:
-            return lib
-    source = Path(source)
+    lib = _load(Path(source), prebuilt)
+    if lib is None and sanitizing():
+        raise RuntimeError(f"NFBC_SANITIZE=1: no sanitizer build of {source} could be built and "
+                           "loaded (is the ASan runtime preloaded? see the Makefile's sanitize)")
+    return lib
+
+
+def _load(source: Path, prebuilt: Path | None) -> ctypes.CDLL | None:
     try:
+        ident = build_id(source)
         cached = cache_path(source)
-    except OSError:  # the source is unreadable: nothing to compile
+    except OSError:  # the source is unreadable: nothing to compile, nothing to check against
         return None
+    if prebuilt is not None and Path(prebuilt).is_file():
+        lib = _open(prebuilt, ident)
+        if lib is not None:
+            return lib
     if cached.is_file():
-        lib = _open(cached)
+        lib = _open(cached, ident)
         if lib is not None:
             return lib
     try:
-        return _open(compile_to(source, cached))
+        return _open(compile_to(source, cached), ident)
     except subprocess.CalledProcessError:  # the compiler refused: it would again elsewhere
         return None
     except OSError:  # no compiler, or the cache is not writable: try a private directory
@@ -147,7 +227,7 @@ def load(source: Path, prebuilt: Path | None = None) -> ctypes.CDLL | None:
     except OSError:
         return None
     try:
-        return _open(compile_to(source, out))
+        return _open(compile_to(source, out), ident)
     except (OSError, subprocess.CalledProcessError):
         shutil.rmtree(out.parent, ignore_errors=True)
         return None

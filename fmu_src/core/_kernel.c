@@ -4,43 +4,196 @@
  * known chain (x_i' = f_i + g_i x_(i+1), constant f_i, g_i) and whose last equation is identified:
  *   - ANFIS (2): bell memberships, grid/paired rules, first- or zero-order Sugeno consequents;
  *   - observer (12), optionally extended, RK4 with y interpolated linearly and u held;
- *   - the identified system (4) driven by u alone.
- * No allocation, no global state: every call gets its descriptor and buffers.
+ *   - the identified system (4) driven by u alone;
+ *   - the controller's whole ordinary step (nfbc_step, below).
+ * No allocation, no global state: every call gets its descriptors and buffers.
  * Build without value-changing optimisations (no -ffast-math, -ffp-contract=off).
+ *
+ * Memory safety. The data layouts are declared once, here, by the field lists below (X macros):
+ * they generate the structs and the tables nfbc_layout() exports, from which kernel.py builds its
+ * ctypes mirrors and checks their sizes and offsets when it loads the library. Every buffer has a
+ * fixed capacity (MAXN, MAXR, MAXP) or comes with its length; every entry point checks every count
+ * and index it is given against them before it reads or writes anything, and refuses (returns a
+ * code; nfbc_step declines and the numpy path runs) when one is out of range.
  */
 #include <math.h>
+#include <stddef.h>
+#include <stdint.h>
 #include <string.h>
 #include <time.h>
 
-#define MAXN 16
-#define MAXR 256
+#define MAXN 16          /* states, premises, consequents, reference order, VSC weights */
+#define MAXR 256         /* rules of one network, and memberships of one network in all */
+#define MAXP 64          /* identified parameters of the one-call step */
+#define MAXV (2 * MAXN + 2)  /* the affine forms' variables: x_hat (m), y_d..y_d^(m), 1 */
 
-/* ANFIS descriptor, flattened (doubles and ints, see kernel.py: _pack_anfis):
- * ints:    P, R, order, nc, then sig[P], nmf[P], combos[R*P], cons_idx[nc-1]
- * doubles: output_scale, then for each premise its nmf (c, a, b) triples, then cons_scale[nc-1] */
+/* ---- declared layouts ------------------------------------------------------------------------
+ * X(name) for scalars, X(name, capacity) for arrays; int32_t and double fields. */
+
+/* One ANFIS network (kernel.py packs it): P premises reading signals sig[P] (0-based) with nmf[P]
+ * membership functions whose (c, a, b) triples are mf[3 * sum(nmf)], premise by premise; R rules,
+ * combos[R * P] the function of each premise in each rule; nc consequents per rule, the first nc - 1
+ * of order-1 networks the signals cons_idx scaled by cons_scale, the last the constant 1. */
+#define NFBC_ANFIS_INTS(X) X(P) X(R) X(order) X(nc)
+#define NFBC_ANFIS_INT_ARRAYS(X) X(sig, MAXN) X(nmf, MAXN) X(combos, MAXR * MAXN) X(cons_idx, MAXN)
+#define NFBC_ANFIS_DOUBLES(X) X(output_scale)
+#define NFBC_ANFIS_DOUBLE_ARRAYS(X) X(mf, 3 * MAXR) X(cons_scale, MAXN)
+
+/* The model of a known chain with the last equation identified: m, n (m + 1 with sigma_hat),
+ * has_f, has_g (f_m, g_m identified), known f_m, g_m otherwise, bounds of g_m, the chain's f[m-1],
+ * g[m-1], observer gains gain[n], Jinv[m * m] (row-major); the networks fnet, gnet. */
+#define NFBC_MODEL_INTS(X) X(m) X(n) X(has_f) X(has_g)
+#define NFBC_MODEL_DOUBLES(X) X(f_m) X(g_m) X(g_lo) X(g_hi)
+#define NFBC_MODEL_DOUBLE_ARRAYS(X) X(f, MAXN) X(g, MAXN) X(gain, MAXN) X(Jinv, MAXN * MAXN)
+
+/* Constants of the one-call step (kernel.py: FastStep). The arrays are row-major and dense (an
+ * N x N matrix in the first N * N entries, N = m + 1); active[n_act] are parameter indices;
+ * excitation points to n_excitation >= n_excite samples. */
+#define NFBC_STEP_INTS(X) \
+    X(m) X(n) X(nsub) X(n_comm) X(n_excite) X(n_params) X(nf) X(n_act) X(n_ref) X(n_w) \
+    X(identify) X(filter) X(adapt_tracking) X(normalize) X(directional) X(detect) X(vsc) \
+    X(extended) X(obs_model_comm) X(has_bounds) X(n_holdoff) X(n_restart) X(f_identified) \
+    X(g_identified) X(has_active) X(n_excitation)
+#define NFBC_STEP_DOUBLES(X) \
+    X(T) X(lam) X(p_min) X(p_max) X(track_lam) X(track_p_min) X(track_p_max) X(threshold) \
+    X(floor) X(a_det) X(ref_gain) X(mu) X(Gamma) X(sigma) X(K_min) X(K_max) X(g_min) \
+    X(sigma_gain) X(u_max) X(f_known) X(g_known)
+#define NFBC_STEP_DOUBLE_ARRAYS(X) \
+    X(Phi_y, MAXN * MAXN) X(G0_y, MAXN) X(G1_y, MAXN) X(Phi_u, MAXN * MAXN) X(G0_u, MAXN) \
+    X(C, MAXN * (MAXN + 1)) X(lower, MAXP) X(upper, MAXP) X(ref_a, MAXN) \
+    X(ref_Phi, MAXN * MAXN) X(ref_Gam, MAXN) X(form_z, MAXN * MAXV) X(form_xd, MAXN * MAXV) \
+    X(form_num, MAXV) X(w_const, MAXN) X(theta_prior, MAXP)
+#define NFBC_STEP_INT_ARRAYS(X) X(active, MAXP)
+#define NFBC_STEP_POINTERS(X) X(excitation)
+
+/* The controller state's arrays the step reads and, when it succeeds, writes: a pointer and the
+ * number of doubles it holds for each. */
+#define NFBC_STATE_ARRAYS(X) X(xe) X(theta) X(P) X(wy) X(wu) X(wr) X(K) X(mem) X(diag) X(xi)
+
+/* The step's scalars in and out, a double array in this order. */
+#define NFBC_SCALARS(X) X(k) X(y_prev) X(u) X(id_level) X(id_quiet) X(k_change) X(phase) X(p_dim)
+
+#define INT_FIELD(name) int32_t name;
+#define DOUBLE_FIELD(name) double name;
+#define INT_ARRAY_FIELD(name, cap) int32_t name[cap];
+#define DOUBLE_ARRAY_FIELD(name, cap) double name[cap];
+#define POINTER_FIELD(name) const double *name;
+#define STATE_POINTER_FIELD(name) double *name;
+#define STATE_LENGTH_FIELD(name) int32_t n_##name;
+
+typedef struct {
+    NFBC_ANFIS_INTS(INT_FIELD)
+    NFBC_ANFIS_INT_ARRAYS(INT_ARRAY_FIELD)
+    NFBC_ANFIS_DOUBLES(DOUBLE_FIELD)
+    NFBC_ANFIS_DOUBLE_ARRAYS(DOUBLE_ARRAY_FIELD)
+} nfbc_anfis;
+
+typedef struct {
+    NFBC_MODEL_INTS(INT_FIELD)
+    NFBC_MODEL_DOUBLES(DOUBLE_FIELD)
+    NFBC_MODEL_DOUBLE_ARRAYS(DOUBLE_ARRAY_FIELD)
+    nfbc_anfis fnet, gnet;
+} nfbc_model;
+
+typedef struct {
+    NFBC_STEP_INTS(INT_FIELD)
+    NFBC_STEP_DOUBLES(DOUBLE_FIELD)
+    NFBC_STEP_DOUBLE_ARRAYS(DOUBLE_ARRAY_FIELD)
+    NFBC_STEP_INT_ARRAYS(INT_ARRAY_FIELD)
+    NFBC_STEP_POINTERS(POINTER_FIELD)
+} nfbc_step_consts;
+
+typedef struct {
+    NFBC_STATE_ARRAYS(STATE_POINTER_FIELD)
+    NFBC_STATE_ARRAYS(STATE_LENGTH_FIELD)
+} nfbc_state;
+
+#define SCALAR_INDEX(name) C_##name,
+enum { NFBC_SCALARS(SCALAR_INDEX) C_COUNT };
+
+/* ---- the layout tables (nfbc_layout) ----------------------------------------------------------
+ * kind: 'i' int32, 'd' double, 'p' pointer to double, 'a' nfbc_anfis (nested), 'x' index into the
+ * scalars array, 'k' a capacity (its value in count); count: elements (1 for scalars). */
+typedef struct {
+    const char *name;
+    int32_t kind, offset, count;
+} nfbc_field;
+
+#define T_INT(name) {#name, 'i', (int32_t)offsetof(LAYOUT_T, name), 1},
+#define T_DOUBLE(name) {#name, 'd', (int32_t)offsetof(LAYOUT_T, name), 1},
+#define T_INT_ARRAY(name, cap) {#name, 'i', (int32_t)offsetof(LAYOUT_T, name), cap},
+#define T_DOUBLE_ARRAY(name, cap) {#name, 'd', (int32_t)offsetof(LAYOUT_T, name), cap},
+#define T_POINTER(name) {#name, 'p', (int32_t)offsetof(LAYOUT_T, name), 1},
+#define T_LENGTH(name) {"n_" #name, 'i', (int32_t)offsetof(LAYOUT_T, n_##name), 1},
+#define T_SCALAR(name) {#name, 'x', (int32_t)(C_##name * sizeof(double)), 1},
+#define END {0, 0, 0, 0}
+
+#define LAYOUT_T nfbc_anfis
+static const nfbc_field anfis_fields[] = {
+    NFBC_ANFIS_INTS(T_INT) NFBC_ANFIS_INT_ARRAYS(T_INT_ARRAY) NFBC_ANFIS_DOUBLES(T_DOUBLE)
+    NFBC_ANFIS_DOUBLE_ARRAYS(T_DOUBLE_ARRAY) END};
+#undef LAYOUT_T
+#define LAYOUT_T nfbc_model
+static const nfbc_field model_fields[] = {
+    NFBC_MODEL_INTS(T_INT) NFBC_MODEL_DOUBLES(T_DOUBLE) NFBC_MODEL_DOUBLE_ARRAYS(T_DOUBLE_ARRAY)
+    {"fnet", 'a', (int32_t)offsetof(nfbc_model, fnet), 1},
+    {"gnet", 'a', (int32_t)offsetof(nfbc_model, gnet), 1}, END};
+#undef LAYOUT_T
+#define LAYOUT_T nfbc_step_consts
+static const nfbc_field step_fields[] = {
+    NFBC_STEP_INTS(T_INT) NFBC_STEP_DOUBLES(T_DOUBLE) NFBC_STEP_DOUBLE_ARRAYS(T_DOUBLE_ARRAY)
+    NFBC_STEP_INT_ARRAYS(T_INT_ARRAY) NFBC_STEP_POINTERS(T_POINTER) END};
+#undef LAYOUT_T
+#define LAYOUT_T nfbc_state
+static const nfbc_field state_fields[] = {
+    NFBC_STATE_ARRAYS(T_POINTER) NFBC_STATE_ARRAYS(T_LENGTH) END};
+#undef LAYOUT_T
+static const nfbc_field scalar_fields[] = {NFBC_SCALARS(T_SCALAR) END};
+static const nfbc_field capacities[] = {
+    {"MAXN", 'k', 0, MAXN}, {"MAXR", 'k', 0, MAXR}, {"MAXP", 'k', 0, MAXP}, END};
+
+/* The table of one layout ("anfis", "model", "step", "state", "scalars", "capacities"), ended by a
+ * NULL name, and the size of its struct in *size; for "field", NULL and the size of a table entry;
+ * NULL and 0 for another name. */
+const nfbc_field *nfbc_layout(const char *which, int32_t *size)
+{
+    static const struct { const char *name; const nfbc_field *fields; int32_t size; } all[] = {
+        {"anfis", anfis_fields, sizeof(nfbc_anfis)}, {"model", model_fields, sizeof(nfbc_model)},
+        {"step", step_fields, sizeof(nfbc_step_consts)}, {"state", state_fields, sizeof(nfbc_state)},
+        {"scalars", scalar_fields, C_COUNT * sizeof(double)}, {"capacities", capacities, 0},
+        {"field", NULL, sizeof(nfbc_field)}};
+    for (size_t i = 0; i < sizeof all / sizeof all[0]; ++i)
+        if (strcmp(which, all[i].name) == 0) {
+            *size = all[i].size;
+            return all[i].fields;
+        }
+    *size = 0;
+    return NULL;
+}
+
+/* ---- checked views of the descriptors ---------------------------------------------------------- */
+
+/* A network as the evaluation below reads it */
 typedef struct {
     int P, R, order, nc;
-    const int *sig, *nmf, *combos, *cons_idx;
+    const int32_t *sig, *nmf, *combos, *cons_idx;
     const double *mf, *cons_scale;
     double output_scale;
 } anfis_t;
 
-/* Unpack and check a network reading nx signals: every count within the buffers below (P <= MAXN
- * premises, R <= MAXR rules, nc <= MAXN consequents, MAXR memberships in all), every index within
- * its range. Returns 0, or 1 (refused: nothing may be evaluated). */
-static int anfis_unpack(const int *iv, const double *dv, int nx, anfis_t *a)
+/* View of a network reading nx signals, after checking every count against the capacities (P <=
+ * MAXN premises, R <= MAXR rules, nc <= MAXN consequents, MAXR memberships in all) and every index
+ * against its range. Returns 0, or 1 (refused: nothing may be evaluated). */
+static int anfis_view(const nfbc_anfis *src, int nx, anfis_t *a)
 {
-    a->P = iv[0]; a->R = iv[1]; a->order = iv[2]; a->nc = iv[3];
+    a->P = src->P; a->R = src->R; a->order = src->order; a->nc = src->nc;
     if (a->P < 0 || a->P > MAXN || a->R < 1 || a->R > MAXR || (a->P == 0 && a->R != 1)
         || (a->order != 0 && a->order != 1) || a->nc < 1 || a->nc > MAXN
-        || (a->order == 0 && a->nc != 1))
+        || (a->order == 0 && a->nc != 1) || (a->P > 0 && a->R > MAXR * MAXN / a->P))
         return 1;
-    a->sig = iv + 4;
-    a->nmf = a->sig + a->P;
-    a->combos = a->nmf + a->P;
-    a->cons_idx = a->combos + a->R * a->P;
-    a->output_scale = dv[0];
-    a->mf = dv + 1;
+    a->sig = src->sig; a->nmf = src->nmf; a->combos = src->combos; a->cons_idx = src->cons_idx;
+    a->output_scale = src->output_scale;
+    a->mf = src->mf; a->cons_scale = src->cons_scale;
     int nmf_total = 0;
     for (int p = 0; p < a->P; ++p) {
         if (a->sig[p] < 0 || a->sig[p] >= nx || a->nmf[p] < 1 || a->nmf[p] > MAXR - nmf_total)
@@ -53,7 +206,6 @@ static int anfis_unpack(const int *iv, const double *dv, int nx, anfis_t *a)
     if (a->order == 1)
         for (int l = 0; l < a->nc - 1; ++l)
             if (a->cons_idx[l] < 0 || a->cons_idx[l] >= nx) return 1;
-    a->cons_scale = a->mf + 3 * nmf_total;
     return 0;
 }
 
@@ -140,34 +292,34 @@ static double anfis_value(const anfis_t *a, const double *x, const double *theta
     return f;
 }
 
-/* Model descriptor (doubles): m, n, has_f_net, has_g_net, f_known_m, g_known_m, g_lo, g_hi,
- * f[m-1], g[m-1], gains[n], Jinv[m*m]; the networks come separately. */
+/* The model as the evaluation below reads it */
 typedef struct {
     int m, n, has_f, has_g;
     double f_m, g_m, g_lo, g_hi;
     const double *f, *g, *gain, *Jinv;
     anfis_t fnet, gnet;
-    int nf;
+    int nf, ng;          /* parameters of each network: theta = [f's, g's] */
 } model_t;
 
-/* Unpack and check a model descriptor: 2 <= m < MAXN, n = m or m + 1, the networks as
- * anfis_unpack checks them. Returns 0, or 1 (refused). */
-static int model_unpack(const double *dv, const int *fi, const double *fd, const int *gi,
-                        const double *gd, model_t *md)
+/* View of a model descriptor after checking it: 2 <= m < MAXN, n = m or m + 1, the networks as
+ * anfis_view checks them (reading the m states). Returns 0, or 1 (refused). */
+static int model_view(const nfbc_model *src, model_t *md)
 {
-    if (!(dv[0] >= 2 && dv[0] <= MAXN - 1 && dv[1] >= dv[0] && dv[1] <= dv[0] + 1)) return 1;
-    md->m = (int)dv[0]; md->n = (int)dv[1]; md->has_f = (int)dv[2]; md->has_g = (int)dv[3];
-    md->f_m = dv[4]; md->g_m = dv[5]; md->g_lo = dv[6]; md->g_hi = dv[7];
-    md->f = dv + 8;
-    md->g = md->f + (md->m - 1);
-    md->gain = md->g + (md->m - 1);
-    md->Jinv = md->gain + md->n;
-    md->nf = 0;
+    if (src == NULL || src->m < 2 || src->m > MAXN - 1 || src->n < src->m || src->n > src->m + 1
+        || (src->has_f != 0 && src->has_f != 1) || (src->has_g != 0 && src->has_g != 1))
+        return 1;
+    md->m = src->m; md->n = src->n; md->has_f = src->has_f; md->has_g = src->has_g;
+    md->f_m = src->f_m; md->g_m = src->g_m; md->g_lo = src->g_lo; md->g_hi = src->g_hi;
+    md->f = src->f; md->g = src->g; md->gain = src->gain; md->Jinv = src->Jinv;
+    md->nf = md->ng = 0;
     if (md->has_f) {
-        if (anfis_unpack(fi, fd, md->m, &md->fnet)) return 1;
+        if (anfis_view(&src->fnet, md->m, &md->fnet)) return 1;
         md->nf = md->fnet.R * md->fnet.nc;
     }
-    if (md->has_g && anfis_unpack(gi, gd, md->m, &md->gnet)) return 1;
+    if (md->has_g) {
+        if (anfis_view(&src->gnet, md->m, &md->gnet)) return 1;
+        md->ng = md->gnet.R * md->gnet.nc;
+    }
     return 0;
 }
 
@@ -206,26 +358,21 @@ static int observer_rhs(const model_t *md, const double *xe, double y, double u,
     return 0;
 }
 
-/* Observer (12) over one sample: xe[n] in place (open_loop: no output injection, for a missing
- * sample). Returns 0 ok, 1 undefined model, 2 non-finite, 3 descriptor refused. */
-int nfbc_observer_advance(const double *dv, const int *fi, const double *fd, const int *gi,
-                          const double *gd, const double *theta, double *xe, double y_prev,
-                          double y_now, double u, double T, int nsub, int open_loop)
+static int observer_advance(const model_t *md, const double *theta, double *xe, double y_prev,
+                            double y_now, double u, double T, int nsub, int open_loop)
 {
-    model_t md;
-    if (model_unpack(dv, fi, fd, gi, gd, &md) || nsub < 1) return 3;
-    int n = md.n;
+    int n = md->n;
     double dt = T / nsub, dy = (y_now - y_prev) / nsub;
     double k1[MAXN], k2[MAXN], k3[MAXN], k4[MAXN], xa[MAXN];
     for (int s = 0; s < nsub; ++s) {
         double y0 = y_prev + s * dy;
-        if (observer_rhs(&md, xe, y0, u, theta, k1, open_loop)) return 1;
+        if (observer_rhs(md, xe, y0, u, theta, k1, open_loop)) return 1;
         for (int i = 0; i < n; ++i) xa[i] = xe[i] + 0.5 * dt * k1[i];
-        if (observer_rhs(&md, xa, y0 + 0.5 * dy, u, theta, k2, open_loop)) return 1;
+        if (observer_rhs(md, xa, y0 + 0.5 * dy, u, theta, k2, open_loop)) return 1;
         for (int i = 0; i < n; ++i) xa[i] = xe[i] + 0.5 * dt * k2[i];
-        if (observer_rhs(&md, xa, y0 + 0.5 * dy, u, theta, k3, open_loop)) return 1;
+        if (observer_rhs(md, xa, y0 + 0.5 * dy, u, theta, k3, open_loop)) return 1;
         for (int i = 0; i < n; ++i) xa[i] = xe[i] + dt * k3[i];
-        if (observer_rhs(&md, xa, y0 + dy, u, theta, k4, open_loop)) return 1;
+        if (observer_rhs(md, xa, y0 + dy, u, theta, k4, open_loop)) return 1;
         for (int i = 0; i < n; ++i)
             xe[i] += (dt / 6.0) * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
     }
@@ -233,49 +380,71 @@ int nfbc_observer_advance(const double *dv, const int *fi, const double *fd, con
     return 0;
 }
 
-/* Identified system (4) over one sample: xi[m] in place. Returns 0 ok, 1 undefined model,
- * 3 descriptor refused. */
-int nfbc_model_advance(const double *dv, const int *fi, const double *fd, const int *gi,
-                       const double *gd, const double *theta, double *xi, double u, double T,
-                       int nsub)
+static int model_advance(const model_t *md, const double *theta, double *xi, double u, double T,
+                         int nsub)
 {
-    model_t md;
-    if (model_unpack(dv, fi, fd, gi, gd, &md) || nsub < 1) return 3;
-    int m = md.m;
+    int m = md->m;
     double dt = T / nsub;
     double k1[MAXN], k2[MAXN], k3[MAXN], k4[MAXN], xa[MAXN];
     for (int s = 0; s < nsub; ++s) {
-        if (model_F(&md, xi, u, theta, k1)) return 1;
+        if (model_F(md, xi, u, theta, k1)) return 1;
         for (int i = 0; i < m; ++i) xa[i] = xi[i] + 0.5 * dt * k1[i];
-        if (model_F(&md, xa, u, theta, k2)) return 1;
+        if (model_F(md, xa, u, theta, k2)) return 1;
         for (int i = 0; i < m; ++i) xa[i] = xi[i] + 0.5 * dt * k2[i];
-        if (model_F(&md, xa, u, theta, k3)) return 1;
+        if (model_F(md, xa, u, theta, k3)) return 1;
         for (int i = 0; i < m; ++i) xa[i] = xi[i] + dt * k3[i];
-        if (model_F(&md, xa, u, theta, k4)) return 1;
+        if (model_F(md, xa, u, theta, k4)) return 1;
         for (int i = 0; i < m; ++i)
             xi[i] += (dt / 6.0) * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
     }
     return 0;
 }
 
-/* f_hat and clipped g_hat of the last equation at x (outputs of the controller); returns 0, 1
- * undefined, 3 descriptor refused. */
-int nfbc_model_last(const double *dv, const int *fi, const double *fd, const int *gi,
-                    const double *gd, const double *theta, const double *x, double *fg)
+static int model_last(const model_t *md, const double *theta, const double *x, double *fg)
 {
-    model_t md;
-    fg[0] = fg[1] = NAN;
-    if (model_unpack(dv, fi, fd, gi, gd, &md)) return 3;
-    double fv = md.f_m, gv = md.g_m;
-    if (md.has_f) fv = anfis_value(&md.fnet, x, theta);
-    if (md.has_g) {
-        gv = anfis_value(&md.gnet, x, theta + md.nf);
-        if (gv < md.g_lo) gv = md.g_lo;
-        if (gv > md.g_hi) gv = md.g_hi;
+    double fv = md->f_m, gv = md->g_m;
+    if (md->has_f) fv = anfis_value(&md->fnet, x, theta);
+    if (md->has_g) {
+        gv = anfis_value(&md->gnet, x, theta + md->nf);
+        if (gv < md->g_lo) gv = md->g_lo;
+        if (gv > md->g_hi) gv = md->g_hi;
     }
     fg[0] = fv;
     fg[1] = gv;
     return (isnan(fv) || isnan(gv)) ? 1 : 0;
+}
+
+/* Observer (12) over one sample: xe[n_xe] in place (open_loop: no output injection, for a missing
+ * sample); theta holds n_theta parameters. Returns 0 ok, 1 undefined model, 2 non-finite,
+ * 3 refused (descriptor, buffer sizes or nsub out of range; nothing written). */
+int nfbc_observer_advance(const nfbc_model *model, const double *theta, int32_t n_theta,
+                          double *xe, int32_t n_xe, double y_prev, double y_now, double u,
+                          double T, int32_t nsub, int32_t open_loop)
+{
+    model_t md;
+    if (model_view(model, &md) || n_theta != md.nf + md.ng || n_xe != md.n || nsub < 1) return 3;
+    return observer_advance(&md, theta, xe, y_prev, y_now, u, T, nsub, open_loop);
+}
+
+/* Identified system (4) over one sample: xi[n_xi] in place. Returns 0 ok, 1 undefined model,
+ * 3 refused (as above). */
+int nfbc_model_advance(const nfbc_model *model, const double *theta, int32_t n_theta, double *xi,
+                       int32_t n_xi, double u, double T, int32_t nsub)
+{
+    model_t md;
+    if (model_view(model, &md) || n_theta != md.nf + md.ng || n_xi != md.m || nsub < 1) return 3;
+    return model_advance(&md, theta, xi, u, T, nsub);
+}
+
+/* f_hat and clipped g_hat of the last equation at x[n_x >= m] into fg[2] (outputs of the
+ * controller); returns 0, 1 undefined, 3 refused (as above; fg NaN). */
+int nfbc_model_last(const nfbc_model *model, const double *theta, int32_t n_theta,
+                    const double *x, int32_t n_x, double *fg)
+{
+    model_t md;
+    fg[0] = fg[1] = NAN;
+    if (model_view(model, &md) || n_theta != md.nf + md.ng || n_x < md.m) return 3;
+    return model_last(&md, theta, x, fg);
 }
 
 /* ============================================================================================
@@ -290,35 +459,11 @@ int nfbc_model_last(const double *dv, const int *fi, const double *fd, const int
  * Python path then reports with its message).
  * ============================================================================================ */
 
-#define MAXP 64          /* identified parameters */
 #ifndef M_PI
 #define M_PI 3.14159265358979323846
 #endif
 #define STEP_OK 0
 #define STEP_BAIL 1
-
-/* integer constants (si) */
-enum {
-    I_M, I_N, I_NSUB, I_NCOMM, I_NEXCITE, I_NP, I_NF, I_NACT, I_NR, I_NW, I_IDENTIFY,
-    I_FILTER, I_ADAPT_TRACK, I_NORMALIZE, I_DIRECTIONAL, I_DETECT, I_VSC, I_EXTENDED,
-    I_OBS_MODEL_COMM, I_HAS_BOUNDS, I_NHOLDOFF, I_NRESTART, I_F_ID, I_G_ID, I_ACTIVE, I_COUNT
-};
-/* double constants (sd): scalars first, then offsets (in si) of the arrays */
-enum {
-    D_T, D_LAM, D_PMIN, D_PMAX, D_TLAM, D_TPMIN, D_TPMAX, D_THR, D_FLOOR, D_ADET, D_RGAIN,
-    D_MU, D_GAMMA, D_SIGMA, D_KMIN, D_KMAX, D_GMIN, D_SGAIN, D_UMAX, D_FKNOWN, D_GKNOWN,
-    D_COUNT
-};
-/* array offsets into sd, stored in si after I_COUNT */
-enum {
-    A_PHIY, A_G0Y, A_G1Y, A_PHIU, A_G0U, A_CMAP, A_LOWER, A_UPPER, A_RA, A_RPHI, A_RGAM,
-    A_FZ, A_FXD, A_FNUM, A_WC, A_PRIOR, A_EXC, A_COUNT
-};
-/* state pointers */
-enum { S_XE, S_THETA, S_P, S_WY, S_WU, S_WR, S_K, S_MEM, S_DIAG, S_XI, S_COUNT };
-/* scalars in/out */
-enum { C_K, C_YPREV, C_U, C_IDLEVEL, C_IDQUIET, C_KCHANGE, C_PHASE, C_PDIM, C_COUNT };
-
 
 /* Cholesky test: does the symmetric A (n x n) have a Cholesky factor (all pivots > 0)? */
 static int cholesky_ok(const double *A, int n, double *L)
@@ -538,10 +683,11 @@ static int clip_eigenvalues(double *P, int n, double pmin, double pmax)
     return 0;
 }
 
-/* Exported for tests: clip_eigenvalues on a copy-free n x n P (n <= MAXP). */
-int nfbc_clip_eigenvalues(double *P, int n, double pmin, double pmax)
+/* Exported for tests: clip_eigenvalues in place on the n x n P (n <= MAXP) held in n_P doubles;
+ * 0, or 1 (refused, or QL did not converge). */
+int nfbc_clip_eigenvalues(double *P, int32_t n_P, int32_t n, double pmin, double pmax)
 {
-    if (n < 1 || n > MAXP) return 1;
+    if (n < 1 || n > MAXP || n_P < n * n) return 1;
     return clip_eigenvalues(P, n, pmin, pmax);
 }
 
@@ -604,7 +750,7 @@ static void matvec(const double *A, const double *x, int rows, int cols, double 
     for (int i = 0; i < rows; ++i) out[i] = dot(A + i * cols, x, cols);
 }
 
-/* Optional per-part timing (kc[7] non-NULL: PROF_COUNT accumulators in us, and the number of
+/* Optional per-part timing (prof non-NULL: PROF_COUNT accumulators in us, and the number of
  * completed steps last); added only when a step completes. */
 enum { PR_FILTERS, PR_REGRESSION, PR_CHANGE, PR_RLS, PR_OBSERVER, PR_IDSYS, PR_CONTROL, PR_COPIES,
        PROF_COUNT };
@@ -618,120 +764,133 @@ static double now_us(void)
 
 #define MARK(part) do { if (prof) { double t_ = now_us(); pr[part] += t_ - t_mark; t_mark = t_; } } while (0)
 
-int nfbc_step(const void *const *kc, double *const *S, double *sc, double y, double r)
+/* One ordinary sample: md the model, c the constants, s the state's arrays (each with its
+ * length), sc[n_sc] the scalars (NFBC_SCALARS order, in and out), y the measurement, r the
+ * square wave; prof NULL or n_prof = PROF_COUNT + 1 accumulators. Returns STEP_OK with the state
+ * advanced, or STEP_BAIL with nothing written: the samples it leaves to the numpy path, and any
+ * descriptor, count, length or scalar out of range (checked first, against the capacities and the
+ * model). */
+int nfbc_step(const nfbc_model *model, const nfbc_step_consts *c, const nfbc_state *s, double *sc,
+              int32_t n_sc, double y, double r, double *prof, int32_t n_prof)
 {
-    double *prof = (double *)kc[7], pr[PROF_COUNT] = {0}, t_mark = prof ? now_us() : 0.0;
-    const double *dv = kc[0];
-    const int *fi = kc[1], *gi = kc[3];
-    const double *fd = kc[2], *gd = kc[4];
-    const int *si = kc[5];
-    const double *sd = kc[6];
-    const int *ao = si + I_COUNT;           /* array offsets */
+    if (prof != NULL && n_prof != PROF_COUNT + 1) return STEP_BAIL;
+    double pr[PROF_COUNT] = {0}, t_mark = prof ? now_us() : 0.0;
     model_t md;
-    if (model_unpack(dv, fi, fd, gi, gd, &md)) return STEP_BAIL;
-    const int m = si[I_M], n = si[I_N], N = m + 1, np_ = si[I_NP];
-    /* every count within the buffers below, consistent with the model descriptor */
-    const int nfv = si[I_F_ID] ? md.fnet.R * md.fnet.nc : 0;
-    const int ngv = si[I_G_ID] ? md.gnet.R * md.gnet.nc : 0;
-    if (m != md.m || n != md.n || np_ < 1 || np_ > MAXP || si[I_NF] != nfv || nfv + ngv != np_
-        || si[I_F_ID] != md.has_f || si[I_G_ID] != md.has_g
-        || si[I_NACT] < 1 || si[I_NACT] > np_ || si[I_NR] < 1 || si[I_NR] > MAXN
-        || si[I_NW] < 1 || si[I_NW] > MAXN || si[I_NSUB] < 1 || si[I_NEXCITE] < 0)
+    if (c == NULL || s == NULL || sc == NULL || n_sc != C_COUNT || model_view(model, &md))
         return STEP_BAIL;
-    if (si[I_ACTIVE])
-        for (int i = 0; i < si[I_NACT]; ++i)
-            if (ao[A_COUNT + i] < 0 || ao[A_COUNT + i] >= np_) return STEP_BAIL;
-    const double T = sd[D_T];
-    if (!(sc[C_K] >= 0.0 && sc[C_K] < 2147483647.0 && sc[C_KCHANGE] >= -1.0
-          && sc[C_KCHANGE] < 2147483647.0 && sc[C_IDQUIET] >= 0.0 && sc[C_IDQUIET] < 2147483647.0
-          && (sc[C_PHASE] == 0.0 || sc[C_PHASE] == 1.0) && sc[C_PDIM] >= 1.0 && sc[C_PDIM] <= MAXP))
+    const int m = c->m, n = c->n, N = m + 1, np_ = c->n_params;
+    /* every count within the buffers below and consistent with the model */
+    if (m != md.m || n != md.n || np_ < 1 || np_ > MAXP || c->nf != md.nf || md.nf + md.ng != np_
+        || c->f_identified != md.has_f || c->g_identified != md.has_g
+        || c->n_act < 1 || c->n_act > np_ || c->n_ref < 1 || c->n_ref > MAXN
+        || c->n_w < 1 || c->n_w > MAXN || c->nsub < 1 || c->n_excite < 0
+        || c->n_excite > c->n_excitation || (c->n_excite > 0 && c->excitation == NULL))
+        return STEP_BAIL;
+    if (c->has_active)
+        for (int i = 0; i < c->n_act; ++i)
+            if (c->active[i] < 0 || c->active[i] >= np_) return STEP_BAIL;
+    /* the scalars within range (and so their conversions to int) */
+    if (!(sc[C_k] >= 0.0 && sc[C_k] < 2147483647.0 && sc[C_k_change] >= -1.0
+          && sc[C_k_change] < 2147483647.0 && sc[C_id_quiet] >= 0.0
+          && sc[C_id_quiet] < 2147483647.0 && (sc[C_phase] == 0.0 || sc[C_phase] == 1.0)
+          && sc[C_p_dim] >= 1.0 && sc[C_p_dim] <= MAXP))
+        return STEP_BAIL;
+    const double T = c->T;
+    if (!(sc[C_k] >= 0.0 && sc[C_k] < 2147483647.0 && sc[C_k_change] >= -1.0
+          && sc[C_k_change] < 2147483647.0 && sc[C_id_quiet] >= 0.0 && sc[C_id_quiet] < 2147483647.0
+          && (sc[C_phase] == 0.0 || sc[C_phase] == 1.0) && sc[C_p_dim] >= 1.0 && sc[C_p_dim] <= MAXP))
         return STEP_BAIL;                    /* scalars out of range (their int conversions too) */
-    const int k = (int)sc[C_K], phase = (int)sc[C_PHASE];
-    const int t_idx = k - si[I_NCOMM];
+    const int k = (int)sc[C_k], phase = (int)sc[C_phase];
+    const int t_idx = k - c->n_comm;
     const int tracking = phase == 1;
     if (k == 0 || t_idx == 0 || (tracking && t_idx < 0) || (!tracking && t_idx > 0)) return STEP_BAIL;
-    int k_change = (int)sc[C_KCHANGE];
-    if (tracking && k_change >= 0 && k - k_change <= si[I_NRESTART]) return STEP_BAIL;
-    const int pdim = tracking ? si[I_NACT] : np_;
-    if ((int)sc[C_PDIM] != pdim) return STEP_BAIL;
+    int k_change = (int)sc[C_k_change];
+    if (tracking && k_change >= 0 && k - k_change <= c->n_restart) return STEP_BAIL;
+    const int pdim = tracking ? c->n_act : np_;
+    if ((int)sc[C_p_dim] != pdim) return STEP_BAIL;
+    /* the state's arrays hold what this configuration reads and writes */
+    const int nw = c->n_w;
+    if (s->n_xe != n || s->n_theta != np_ || s->n_P != pdim * pdim || s->n_wy != N
+        || s->n_wu != N || s->n_wr != c->n_ref || s->n_K != m * nw || s->n_mem != m + 1
+        || s->n_diag != 4 * m + 1 || s->n_xi != m)
+        return STEP_BAIL;
 
     /* work copies: nothing in S changes unless the step succeeds */
     double xe[MAXN], theta[MAXP], wy[MAXN], wu[MAXN], wr[MAXN], K[MAXN], mem[MAXN + 1];
     double xi[MAXN], diag[4 * MAXN + 1];
     double P[MAXP * MAXP];
-    const int nw = si[I_NW];
-    memcpy(xe, S[S_XE], sizeof(double) * n);
-    memcpy(theta, S[S_THETA], sizeof(double) * np_);
-    memcpy(P, S[S_P], sizeof(double) * pdim * pdim);
-    memcpy(wy, S[S_WY], sizeof(double) * N);
-    memcpy(wu, S[S_WU], sizeof(double) * N);
-    memcpy(wr, S[S_WR], sizeof(double) * si[I_NR]);
-    memcpy(K, S[S_K] + (m - 1) * nw, sizeof(double) * nw);
-    memcpy(mem, S[S_MEM], sizeof(double) * (m + 1));
-    memcpy(diag, S[S_DIAG], sizeof(double) * (4 * m + 1));
-    memcpy(xi, S[S_XI], sizeof(double) * m);
-    double y_prev = sc[C_YPREV], u_prev = sc[C_U], id_level = sc[C_IDLEVEL];
-    int id_quiet = (int)sc[C_IDQUIET];
+    memcpy(xe, s->xe, sizeof(double) * n);
+    memcpy(theta, s->theta, sizeof(double) * np_);
+    memcpy(P, s->P, sizeof(double) * pdim * pdim);
+    memcpy(wy, s->wy, sizeof(double) * N);
+    memcpy(wu, s->wu, sizeof(double) * N);
+    memcpy(wr, s->wr, sizeof(double) * c->n_ref);
+    memcpy(K, s->K + (m - 1) * nw, sizeof(double) * nw);
+    memcpy(mem, s->mem, sizeof(double) * (m + 1));
+    memcpy(diag, s->diag, sizeof(double) * (4 * m + 1));
+    memcpy(xi, s->xi, sizeof(double) * m);
+    double y_prev = sc[C_y_prev], u_prev = sc[C_u], id_level = sc[C_id_level];
+    int id_quiet = (int)sc[C_id_quiet];
     MARK(PR_COPIES);
 
     /* 2-3. filters and identification */
-    if (si[I_FILTER]) {
+    if (c->filter) {
         double tmp[MAXN];
-        const double *Phi = sd + ao[A_PHIY], *G0 = sd + ao[A_G0Y], *G1 = sd + ao[A_G1Y];
+        const double *Phi = c->Phi_y, *G0 = c->G0_y, *G1 = c->G1_y;
         matvec(Phi, wy, N, N, tmp);
         for (int i = 0; i < N; ++i) wy[i] = tmp[i] + G0[i] * y_prev + G1[i] * (y - y_prev);
-        Phi = sd + ao[A_PHIU]; G0 = sd + ao[A_G0U];
+        Phi = c->Phi_u; G0 = c->G0_u;
         matvec(Phi, wu, N, N, tmp);
         for (int i = 0; i < N; ++i) wu[i] = tmp[i] + G0[i] * u_prev;
         MARK(PR_FILTERS);
-        int identifying = si[I_IDENTIFY] && (tracking ? si[I_ADAPT_TRACK] : k <= si[I_NEXCITE]);
+        int identifying = c->identify && (tracking ? c->adapt_tracking : k <= c->n_excite);
         if (identifying && id_quiet == 0) {
             double v[MAXN + 2], xs[MAXN + 1], phi[MAXP];
             for (int i = 0; i < N; ++i) v[i] = wy[i];
             v[N] = 1.0;
-            matvec(sd + ao[A_CMAP], v, m + 1, m + 2, xs);
+            matvec(c->C, v, m + 1, m + 2, xs);
             double uf = wu[0], target = xs[m];
-            int nf = si[I_NF];
-            if (si[I_F_ID]) {
+            int nf = c->nf;
+            if (c->f_identified) {
                 if (anfis_regressor(&md.fnet, xs, phi)) return STEP_BAIL;
             } else {
-                target -= sd[D_FKNOWN];
+                target -= c->f_known;
             }
-            if (si[I_G_ID]) {
+            if (c->g_identified) {
                 if (anfis_regressor(&md.gnet, xs, phi + nf)) return STEP_BAIL;
                 for (int i = nf; i < np_; ++i) phi[i] = phi[i] * uf;
             } else {
-                target -= sd[D_GKNOWN] * uf;
+                target -= c->g_known * uf;
             }
             MARK(PR_REGRESSION);
-            if (tracking && si[I_DETECT]) {
+            if (tracking && c->detect) {
                 double ms = sqrt(1.0 + dot(phi, phi, np_));
                 double e = (target - dot(phi, theta, np_)) / ms;
                 double level = isfinite(id_level) ? id_level : e * e;
-                double bound = sd[D_THR] * sqrt(level) + sd[D_FLOOR];
-                double a = sd[D_ADET];
+                double bound = c->threshold * sqrt(level) + c->floor;
+                double a = c->a_det;
                 double ee = e * e, bb = bound * bound;
                 id_level = (1.0 - a) * level + a * (ee < bb ? ee : bb);
-                if (fabs(e) > bound && (k_change < 0 || k - k_change > si[I_NHOLDOFF]))
+                if (fabs(e) > bound && (k_change < 0 || k - k_change > c->n_holdoff))
                     return STEP_BAIL;          /* a change: the restart is the Python path's */
             }
             MARK(PR_CHANGE);
-            const int *act = (tracking && si[I_ACTIVE]) ? ao + A_COUNT : NULL;
+            const int *act = (tracking && c->has_active) ? c->active : NULL;
             int rc = rls_update(theta, P, phi, target, np_, act, pdim,
-                                tracking ? sd[D_TLAM] : sd[D_LAM],
-                                tracking ? sd[D_TPMIN] : sd[D_PMIN],
-                                tracking ? sd[D_TPMAX] : sd[D_PMAX],
-                                si[I_HAS_BOUNDS] ? sd + ao[A_LOWER] : NULL,
-                                si[I_HAS_BOUNDS] ? sd + ao[A_UPPER] : NULL,
-                                si[I_NORMALIZE], tracking ? si[I_DIRECTIONAL] : 0);
+                                tracking ? c->track_lam : c->lam,
+                                tracking ? c->track_p_min : c->p_min,
+                                tracking ? c->track_p_max : c->p_max,
+                                c->has_bounds ? c->lower : NULL,
+                                c->has_bounds ? c->upper : NULL,
+                                c->normalize, tracking ? c->directional : 0);
             if (rc) return STEP_BAIL;
             MARK(PR_RLS);
         }
     }
     /* 4. observer */
-    const double *theta_obs = (tracking || si[I_OBS_MODEL_COMM]) ? theta : sd + ao[A_PRIOR];
-    if (nfbc_observer_advance(dv, fi, fd, gi, gd, theta_obs, xe, y_prev, y, u_prev, T,
-                              si[I_NSUB], 0))
+    const double *theta_obs = (tracking || c->obs_model_comm) ? theta : c->theta_prior;
+    if (observer_advance(&md, theta_obs, xe, y_prev, y, u_prev, T,
+                              c->nsub, 0))
         return STEP_BAIL;
     if (id_quiet > 0) id_quiet -= 1;
     MARK(PR_OBSERVER);
@@ -741,7 +900,7 @@ int nfbc_step(const void *const *kc, double *const *S, double *sc, double y, dou
         if (finite) {
             double xn[MAXN];
             memcpy(xn, xi, sizeof(double) * m);
-            int rc = nfbc_model_advance(dv, fi, fd, gi, gd, theta, xn, u_prev, T, si[I_NSUB]);
+            int rc = model_advance(&md, theta, xn, u_prev, T, c->nsub);
             int ok = rc == 0;
             for (int i = 0; i < m; ++i) ok &= fabs(xn[i]) < 1e6;
             for (int i = 0; i < m; ++i) xi[i] = ok ? xn[i] : NAN;
@@ -750,20 +909,20 @@ int nfbc_step(const void *const *kc, double *const *S, double *sc, double y, dou
     MARK(PR_IDSYS);
     /* 5-6. reference and control */
     double fg[2];
-    int undefined = nfbc_model_last(dv, fi, fd, gi, gd, theta, xe, fg);
+    int undefined = model_last(&md, theta, xe, fg);
     double u;
     double Knew[MAXN];
     memcpy(Knew, K, sizeof(double) * nw);
     if (t_idx < 0) {
-        u = k < si[I_NEXCITE] ? sd[ao[A_EXC] + k] : 0.0;
+        u = k < c->n_excite ? c->excitation[k] : 0.0;
     } else {
         if (undefined) return STEP_BAIL;
-        const int nr = si[I_NR];
-        const double *ra = sd + ao[A_RA];
+        const int nr = c->n_ref;
+        const double *ra = c->ref_a;
         double jet[2 * MAXN + 2], yd[MAXN + 1];
         int nj = 0;
         for (int i = 0; i < nr; ++i) jet[nj++] = wr[i];
-        jet[nj] = sd[D_RGAIN] * r - dot(ra, wr, nr);
+        jet[nj] = c->ref_gain * r - dot(ra, wr, nr);
         nj++;
         while (nj < m + 1) {
             jet[nj] = -dot(ra, jet + nj - nr, nr);
@@ -771,42 +930,42 @@ int nfbc_step(const void *const *kc, double *const *S, double *sc, double y, dou
         }
         for (int i = 0; i <= m; ++i) yd[i] = jet[i];
         double tmp[MAXN];
-        matvec(sd + ao[A_RPHI], wr, nr, nr, tmp);
-        for (int i = 0; i < nr; ++i) wr[i] = tmp[i] + sd[ao[A_RGAM] + i] * r;
-        double sigma_comp = si[I_EXTENDED] ? sd[D_SGAIN] * xe[m] : 0.0;
+        matvec(c->ref_Phi, wr, nr, nr, tmp);
+        for (int i = 0; i < nr; ++i) wr[i] = tmp[i] + c->ref_Gam[i] * r;
+        double sigma_comp = c->extended ? c->sigma_gain * xe[m] : 0.0;
         const int nv = 2 * m + 2;
         double v[2 * MAXN + 2], z[MAXN], xd[MAXN];
         for (int i = 0; i < m; ++i) v[i] = xe[i];
         for (int i = 0; i <= m; ++i) v[m + i] = yd[i];
         v[nv - 1] = 1.0;
-        matvec(sd + ao[A_FZ], v, m, nv, z);
-        matvec(sd + ao[A_FXD], v, m, nv, xd);
-        double num = dot(sd + ao[A_FNUM], v, nv) - fg[0] - sigma_comp;
-        if (si[I_VSC]) {
-            const double *wc = sd + ao[A_WC];
+        matvec(c->form_z, v, m, nv, z);
+        matvec(c->form_xd, v, m, nv, xd);
+        double num = dot(c->form_num, v, nv) - fg[0] - sigma_comp;
+        if (c->vsc) {
+            const double *wc = c->w_const;
             double phi[MAXN], zm = z[m - 1];
-            double s = (2.0 / M_PI) * atan(zm / sd[D_MU]);
+            double s = (2.0 / M_PI) * atan(zm / c->mu);
             for (int j = 0; j < nw; ++j) phi[j] = s * wc[j];
             num -= dot(Knew, phi, nw);
-            double scale = (1.0 * T) * sd[D_GAMMA];
+            double scale = (1.0 * T) * c->Gamma;
             for (int j = 0; j < nw; ++j) {
-                Knew[j] += scale * (phi[j] * zm - sd[D_SIGMA] * Knew[j]);
-                if (Knew[j] < sd[D_KMIN]) Knew[j] = sd[D_KMIN];
-                if (Knew[j] > sd[D_KMAX]) Knew[j] = sd[D_KMAX];
+                Knew[j] += scale * (phi[j] * zm - c->sigma * Knew[j]);
+                if (Knew[j] < c->K_min) Knew[j] = c->K_min;
+                if (Knew[j] > c->K_max) Knew[j] = c->K_max;
             }
         }
-        double g = fg[1], gmin = sd[D_GMIN];
+        double g = fg[1], gmin = c->g_min;
         if (gmin > 0.0 && fabs(g) < gmin) g = g >= 0 ? gmin : -gmin;
         if (g == 0.0) return STEP_BAIL;
         u = num / g;
         for (int i = 0; i < m; ++i) mem[i] = xd[i];
         mem[m] = u;
-        if (fabs(u) > sd[D_UMAX]) memcpy(Knew, K, sizeof(double) * nw);   /* anti-windup */
+        if (fabs(u) > c->u_max) memcpy(Knew, K, sizeof(double) * nw);   /* anti-windup */
         diag[0] = yd[0];
         for (int i = 0; i < m; ++i) { diag[1 + i] = z[i]; diag[1 + m + i] = xd[i]; }
     }
-    if (isfinite(sd[D_UMAX])) {
-        double umax = sd[D_UMAX];
+    if (isfinite(c->u_max)) {
+        double umax = c->u_max;
         u = u < -umax ? -umax : u;
         u = u > umax ? umax : u;
     }
@@ -818,19 +977,19 @@ int nfbc_step(const void *const *kc, double *const *S, double *sc, double y, dou
 
     MARK(PR_CONTROL);
     /* commit */
-    memcpy(S[S_XE], xe, sizeof(double) * n);
-    memcpy(S[S_THETA], theta, sizeof(double) * np_);
-    memcpy(S[S_P], P, sizeof(double) * pdim * pdim);
-    memcpy(S[S_WY], wy, sizeof(double) * N);
-    memcpy(S[S_WU], wu, sizeof(double) * N);
-    memcpy(S[S_WR], wr, sizeof(double) * si[I_NR]);
-    memcpy(S[S_K] + (m - 1) * nw, Knew, sizeof(double) * nw);
-    memcpy(S[S_MEM], mem, sizeof(double) * (m + 1));
-    memcpy(S[S_DIAG], diag, sizeof(double) * (4 * m + 1));
-    memcpy(S[S_XI], xi, sizeof(double) * m);
-    sc[C_U] = u;
-    sc[C_IDLEVEL] = id_level;
-    sc[C_IDQUIET] = id_quiet;
+    memcpy(s->xe, xe, sizeof(double) * n);
+    memcpy(s->theta, theta, sizeof(double) * np_);
+    memcpy(s->P, P, sizeof(double) * pdim * pdim);
+    memcpy(s->wy, wy, sizeof(double) * N);
+    memcpy(s->wu, wu, sizeof(double) * N);
+    memcpy(s->wr, wr, sizeof(double) * c->n_ref);
+    memcpy(s->K + (m - 1) * nw, Knew, sizeof(double) * nw);
+    memcpy(s->mem, mem, sizeof(double) * (m + 1));
+    memcpy(s->diag, diag, sizeof(double) * (4 * m + 1));
+    memcpy(s->xi, xi, sizeof(double) * m);
+    sc[C_u] = u;
+    sc[C_id_level] = id_level;
+    sc[C_id_quiet] = id_quiet;
     MARK(PR_COPIES);
     if (prof) {
         for (int i = 0; i < PROF_COUNT; ++i) prof[i] += pr[i];

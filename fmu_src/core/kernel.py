@@ -11,18 +11,29 @@ first needed, into a per-user cache keyed by the source's hash, or shipped prebu
 (``nfbc build`` puts one into the controller FMU). Without a compiler, or with ``NFBC_KERNEL=0``, the
 numpy path runs: same results to rounding (tests/core/test_kernel.py: 1e-12 rad over the paper
 scenarios).
+
+Layouts and memory safety: the structs the kernel reads (a network, the model, the step's
+constants, the state's arrays with their lengths, the scalars) are declared once, in ``_kernel.c``,
+whose ``nfbc_layout`` exports each one's fields, offsets and size, and its capacities (MAXN, MAXR,
+MAXP). :func:`load` builds the ctypes mirrors from these tables and checks that ctypes lays them
+out at the same offsets and sizes, else the library is refused (numpy path); :mod:`fmu_src.native`
+has already refused a library not built from this source with these flags. Python fills every
+field by name (a field it does not know, or one it does not fill, is an error) and hands the kernel
+only configurations within its capacities (:meth:`KernelModel.applies`, :meth:`FastStep.applies`);
+the kernel checks every count, index and length again and declines.
 """
 from __future__ import annotations
 
 import ctypes
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
 from .. import native
 from .structure import Identified
 
-__all__ = ["load", "KernelModel", "FastStep", "compile_kernel"]
+__all__ = ["load", "KernelModel", "FastStep", "compile_kernel", "LayoutError"]
 
 _SRC = Path(__file__).with_name("_kernel.c")
 _PREBUILT = Path(__file__).with_name("_kernel.so")
@@ -30,71 +41,164 @@ _lib = None
 _tried = False
 
 
+class LayoutError(RuntimeError):
+    """A library whose declared layouts ctypes cannot mirror exactly (refused)."""
+
+
 def compile_kernel(out: Path) -> Path:
-    """Compile ``_kernel.c`` into the shared library ``out`` (raises on failure; see
+    """Compile ``_kernel.c`` with the release flags (native.CFLAGS: what an FMU ships) into the
+    shared library ``out`` (raises on failure; see
     :func:`fmu_src.native.compile_to`)."""
-    return native.compile_to(_SRC, out)
+    return native.compile_to(_SRC, out, native.CFLAGS)
 
 
 def load():
-    """The kernel library, or None (disabled with ``NFBC_KERNEL=0``, no compiler, or not loadable;
-    :func:`fmu_src.native.load`)."""
+    """The bound kernel (:func:`_bind`), or None: disabled with ``NFBC_KERNEL=0``, no compiler,
+    not loadable, or refused (built from another source or flags, :func:`fmu_src.native.load`;
+    layouts ctypes does not mirror, :class:`LayoutError`)."""
     global _lib, _tried
     if not _tried:
         _tried = True
         lib = native.load(_SRC, _PREBUILT)
         try:
             _lib = None if lib is None else _bind(lib)
-        except AttributeError:        # a stale library without the current entry points
+        except (AttributeError, LayoutError):   # entry points or layouts not this source's
             _lib = None
     return _lib
 
 
+class _Field(ctypes.Structure):
+    """An entry of the kernel's layout tables (``nfbc_field``; its size is checked too)."""
+
+    _fields_ = [("name", ctypes.c_char_p), ("kind", ctypes.c_int32), ("offset", ctypes.c_int32),
+                ("count", ctypes.c_int32)]
+
+
+_KINDS = {ord("i"): ctypes.c_int32, ord("d"): ctypes.c_double, ord("p"): ctypes.c_void_p}
+
+
+def _table(lib, which: str) -> tuple[list[_Field], int]:
+    size = ctypes.c_int32()
+    ptr = lib.nfbc_layout(which.encode(), ctypes.byref(size))
+    if not ptr:
+        raise LayoutError(f"_kernel: no layout {which!r}")
+    out, i = [], 0
+    while ptr[i].name is not None:
+        out.append(ptr[i])
+        i += 1
+    return out, size.value
+
+
+def _structure(lib, which: str, nested: type | None = None) -> type:
+    """The ctypes mirror of the kernel's struct ``which``, checked field by field."""
+    fields, size = _table(lib, which)
+    members = []
+    for f in fields:
+        kind = nested if f.kind == ord("a") else _KINDS.get(f.kind)
+        if kind is None or f.count < 1:
+            raise LayoutError(f"_kernel: layout {which!r}: field {f.name!r} of kind {f.kind}")
+        members.append((f.name.decode(), kind * f.count if f.count > 1 else kind))
+    cls = type(f"nfbc_{which}", (ctypes.Structure,), {"_fields_": members})
+    wrong = [f.name.decode() for f in fields if getattr(cls, f.name.decode()).offset != f.offset]
+    if wrong or ctypes.sizeof(cls) != size:
+        raise LayoutError(f"_kernel: layout {which!r}: ctypes puts {wrong or 'the size'} elsewhere "
+                          f"({ctypes.sizeof(cls)} bytes against {size})")
+    return cls
+
+
 def _bind(lib):
-    P = ctypes.c_void_p
-    D, I = ctypes.c_double, ctypes.c_int
-    lib.nfbc_observer_advance.argtypes = [P, P, P, P, P, P, P, D, D, D, D, I, I]
-    lib.nfbc_observer_advance.restype = I
-    lib.nfbc_model_advance.argtypes = [P, P, P, P, P, P, P, D, D, I]
-    lib.nfbc_model_advance.restype = I
-    lib.nfbc_model_last.argtypes = [P, P, P, P, P, P, P, P]
-    lib.nfbc_model_last.restype = I
-    lib.nfbc_clip_eigenvalues.argtypes = [P, I, D, D]
-    lib.nfbc_clip_eigenvalues.restype = I
-    lib.nfbc_step.argtypes = [P, P, P, D, D]
-    lib.nfbc_step.restype = I
-    return lib
+    """The library with its entry points' signatures and its layouts mirrored.
+
+    Returns
+    -------
+    SimpleNamespace
+        ``lib``, the entry points (``nfbc_step``, ...), the ctypes structures ``Anfis``, ``Model``,
+        ``Consts``, ``State``, ``scalars`` ({name: index}) and ``capacity`` ({"MAXN": 16, ...}).
+
+    Raises
+    ------
+    AttributeError
+        An entry point is missing.
+    LayoutError
+        A layout ctypes does not reproduce (offsets, sizes, table entries).
+    """
+    size = ctypes.c_int32()
+    lib.nfbc_layout.argtypes = [ctypes.c_char_p, ctypes.POINTER(ctypes.c_int32)]
+    lib.nfbc_layout.restype = ctypes.POINTER(_Field)
+    lib.nfbc_layout(b"field", ctypes.byref(size))
+    if size.value != ctypes.sizeof(_Field):
+        raise LayoutError(f"_kernel: a layout entry is {size.value} bytes, not "
+                          f"{ctypes.sizeof(_Field)}")
+    anfis = _structure(lib, "anfis")
+    k = SimpleNamespace(lib=lib, Anfis=anfis, Model=_structure(lib, "model", anfis),
+                        Consts=_structure(lib, "step"), State=_structure(lib, "state"))
+    fields, size_sc = _table(lib, "scalars")
+    k.scalars = {f.name.decode(): f.offset // 8 for f in fields}
+    if sorted(k.scalars.values()) != list(range(len(fields))) or size_sc != 8 * len(fields):
+        raise LayoutError("_kernel: the scalars are not consecutive doubles")
+    k.capacity = {f.name.decode(): f.count for f in _table(lib, "capacities")[0]}
+    P, I32, D = ctypes.c_void_p, ctypes.c_int32, ctypes.c_double
+    signatures = {
+        # model, theta, n_theta, state, n_state, y_prev, y_now, u, T, nsub, open_loop
+        "nfbc_observer_advance": [P, P, I32, P, I32, D, D, D, D, I32, I32],
+        "nfbc_model_advance": [P, P, I32, P, I32, D, D, I32],   # model, theta, n, xi, n, u, T, nsub
+        "nfbc_model_last": [P, P, I32, P, I32, P],              # model, theta, n, x, n, fg[2]
+        "nfbc_clip_eigenvalues": [P, I32, I32, D, D],           # P, its length, n, p_min, p_max
+        "nfbc_step": [P, P, P, P, I32, D, D, P, I32],           # model, consts, state, sc, n, y, r, prof, n
+    }
+    for name, argtypes in signatures.items():
+        fn = getattr(lib, name)
+        fn.argtypes, fn.restype = argtypes, I32
+        setattr(k, name, fn)
+    return k
 
 
-def _pack_anfis(net) -> tuple[np.ndarray, np.ndarray]:
+def _fill(struct: ctypes.Structure, values: dict) -> None:
+    """Set every field of ``struct`` from ``values`` by name; arrays within their capacity."""
+    names = [name for name, _ in struct._fields_]
+    if set(names) != set(values):
+        missing, unknown = sorted(set(names) - set(values)), sorted(set(values) - set(names))
+        raise LayoutError(f"_kernel {type(struct).__name__}: not filled {missing}, "
+                          f"unknown {unknown}")
+    for name, kind in struct._fields_:
+        v = values[name]
+        if isinstance(v, ctypes.Structure) or not issubclass(kind, ctypes.Array):
+            setattr(struct, name, v)
+            continue
+        a = np.ravel(np.asarray(v))
+        if a.size > kind._length_:
+            raise ValueError(f"_kernel: {name} has {a.size} values, the kernel holds "
+                             f"{kind._length_}")
+        np.ctypeslib.as_array(getattr(struct, name))[:a.size] = a
+
+
+def _pack_anfis(k, net) -> ctypes.Structure:
     spec = net.spec
-    P = len(spec.premises)
-    ints = [P, net.n_rules, spec.order, spec.n_consequent]
-    ints += [m.signal - 1 for m in spec.premises]
-    ints += [m.size for m in spec.premises]
-    ints += [int(v) for v in net._combos.ravel()]
-    if spec.order == 1:
-        ints += [s - 1 for s in spec.consequent_signals]
-    dbl = [spec.output_scale]
-    for m in spec.premises:
-        for c, a, b in zip(m.centers, m.widths, m.exponents):
-            dbl += [c, a, b]
-    if spec.order == 1:
-        dbl += list(spec.scales)
-    return np.array(ints, dtype=np.intc), np.array(dbl, dtype=float)
+    mf = [v for m in spec.premises for c, a, b in zip(m.centers, m.widths, m.exponents)
+          for v in (c, a, b)]
+    out = k.Anfis()
+    _fill(out, dict(
+        P=len(spec.premises), R=net.n_rules, order=spec.order, nc=spec.n_consequent,
+        sig=[m.signal - 1 for m in spec.premises], nmf=[m.size for m in spec.premises],
+        combos=net._combos.ravel().astype(np.int32),
+        cons_idx=[s - 1 for s in spec.consequent_signals] if spec.order == 1 else [],
+        output_scale=spec.output_scale, mf=mf,
+        cons_scale=list(spec.scales) if spec.order == 1 else []))
+    return out
 
 
-# The kernel's capacities: its fixed buffers (MAXN, MAXR, MAXP in _kernel.c). A configuration
-# beyond them is never handed to the kernel (KernelModel.applies, FastStep.applies); the kernel
-# checks them again and declines.
-MAXN, MAXR, MAXP = 16, 256, 64
+def _fits(k, net) -> bool:
+    """Whether a network fits the kernel's fixed buffers (its MAXR, MAXN)."""
+    spec, cap = net.spec, k.capacity
+    return (net.n_rules <= cap["MAXR"] and spec.n_consequent <= cap["MAXN"]
+            and len(spec.premises) <= cap["MAXN"]
+            and sum(m.size for m in spec.premises) <= cap["MAXR"])
 
 
-def _fits(net) -> bool:
-    """Whether a network fits the kernel's fixed buffers (MAXR, MAXN in _kernel.c)."""
-    spec = net.spec
-    return (net.n_rules <= MAXR and spec.n_consequent <= MAXN and len(spec.premises) <= MAXN
-            and sum(m.size for m in spec.premises) <= MAXR)
+def _ready(a, n: int) -> bool:
+    """Is ``a`` a contiguous float64 array of ``n`` values (what the kernel reads and writes)?"""
+    return (isinstance(a, np.ndarray) and a.dtype == np.float64 and a.flags.c_contiguous
+            and a.size == n)
 
 
 class KernelModel:
@@ -102,6 +206,8 @@ class KernelModel:
 
     Parameters
     ----------
+    lib : SimpleNamespace
+        The bound kernel (:func:`load`).
     structure : PlantStructure
         Must be a known chain with only equation m identified (:meth:`applies`).
     model : EquationModel
@@ -115,22 +221,41 @@ class KernelModel:
         m = structure.m
         self.lib = lib
         f, g = structure.f[m - 1], structure.g[m - 1]
-        head = [m, len(gains), float(model.f_net is not None), float(model.g_net is not None),
-                0.0 if isinstance(f, Identified) else f.value,
-                0.0 if isinstance(g, Identified) else g.value,
-                g.lower if isinstance(g, Identified) else -np.inf,
-                g.upper if isinstance(g, Identified) else np.inf]
-        chain_f = [structure.f[i].value for i in range(m - 1)]
-        chain_g = [structure.g[i].value for i in range(m - 1)]
-        self.dv = np.array(head + chain_f + chain_g + list(gains) + list(np.ravel(jac_inv)), float)
-        empty_i, empty_d = np.zeros(1, np.intc), np.zeros(1)
-        self.fi, self.fd = _pack_anfis(model.f_net) if model.f_net is not None else (empty_i, empty_d)
-        self.gi, self.gd = _pack_anfis(model.g_net) if model.g_net is not None else (empty_i, empty_d)
-        self._ptrs = (self.dv.ctypes.data, self.fi.ctypes.data, self.fd.ctypes.data,
-                      self.gi.ctypes.data, self.gd.ctypes.data)
+        empty = lib.Anfis()
+        self.descriptor = lib.Model()
+        _fill(self.descriptor, dict(
+            m=m, n=len(gains), has_f=int(model.f_net is not None),
+            has_g=int(model.g_net is not None),
+            f_m=0.0 if isinstance(f, Identified) else f.value,
+            g_m=0.0 if isinstance(g, Identified) else g.value,
+            g_lo=g.lower if isinstance(g, Identified) else -np.inf,
+            g_hi=g.upper if isinstance(g, Identified) else np.inf,
+            f=[structure.f[i].value for i in range(m - 1)],
+            g=[structure.g[i].value for i in range(m - 1)],
+            gain=np.asarray(gains, float), Jinv=np.asarray(jac_inv, float),
+            fnet=_pack_anfis(lib, model.f_net) if model.f_net is not None else empty,
+            gnet=_pack_anfis(lib, model.g_net) if model.g_net is not None else empty))
+        self.address = ctypes.addressof(self.descriptor)
         self._fg = np.zeros(2)
         self.m, self.n = m, len(gains)
         self.n_theta = model.n_params
+
+    @staticmethod
+    def applies(lib, structure, models) -> bool:
+        """True for a known chain whose only identified equation is the last one, within the
+        kernel's capacities."""
+        return (structure.is_known_chain() and len(models) == 1 and models[0].i == structure.m
+                and 2 <= structure.m <= lib.capacity["MAXN"] - 1
+                and all(_fits(lib, net) for net in (models[0].f_net, models[0].g_net)
+                        if net is not None))
+
+    def _check(self, theta: np.ndarray, x: np.ndarray, n_x: int) -> None:
+        """The buffers the kernel reads (theta) and reads or writes (x) have its sizes."""
+        for name, a, n in (("theta", theta, self.n_theta), ("state", x, n_x)):
+            if not (_ready(a, n) and a.ndim == 1):
+                raise ValueError(f"kernel: {name} must be a contiguous float64 array of shape "
+                                 f"({n},), not {getattr(a, 'dtype', type(a))} "
+                                 f"{getattr(a, 'shape', '')}")
 
     @staticmethod
     def _refused(rc: int) -> int:
@@ -138,57 +263,31 @@ class KernelModel:
             raise RuntimeError("compiled kernel: model descriptor refused (sizes out of range)")
         return rc
 
-    @staticmethod
-    def applies(structure, models) -> bool:
-        """True for a known chain whose only identified equation is the last one."""
-        return (structure.is_known_chain() and len(models) == 1 and models[0].i == structure.m
-                and 2 <= structure.m <= MAXN - 1
-                and all(_fits(net) for net in (models[0].f_net, models[0].g_net) if net is not None))
-
-    def _check(self, theta: np.ndarray, x: np.ndarray, n_x: int) -> None:
-        """The buffers the kernel reads (theta) and reads or writes (x) have its sizes."""
-        for name, a, n in (("theta", theta, self.n_theta), ("state", x, n_x)):
-            if not (isinstance(a, np.ndarray) and a.dtype == np.float64 and a.flags.c_contiguous
-                    and a.shape == (n,)):
-                raise ValueError(f"kernel: {name} must be a contiguous float64 array of shape "
-                                 f"({n},), not {getattr(a, 'dtype', type(a))} "
-                                 f"{getattr(a, 'shape', '')}")
-
     def observer_advance(self, theta: np.ndarray, xe: np.ndarray, y_prev: float, y_now: float,
                          u: float, T: float, nsub: int, open_loop: bool = False) -> int:
         """Integrate the observer state ``xe`` in place (``open_loop``: no output injection);
         0 ok, 1 undefined model, 2 non-finite."""
         self._check(theta, xe, self.n)
         return self._refused(self.lib.nfbc_observer_advance(
-            *self._ptrs, theta.ctypes.data, xe.ctypes.data, y_prev, y_now, u, T, nsub,
-            int(open_loop)))
+            self.address, theta.ctypes.data, theta.size, xe.ctypes.data, xe.size, y_prev, y_now,
+            u, T, nsub, int(open_loop)))
 
     def model_advance(self, theta: np.ndarray, xi: np.ndarray, u: float, T: float, nsub: int) -> int:
         self._check(theta, xi, self.m)
         return self._refused(self.lib.nfbc_model_advance(
-            *self._ptrs, theta.ctypes.data, xi.ctypes.data, u, T, nsub))
+            self.address, theta.ctypes.data, theta.size, xi.ctypes.data, xi.size, u, T, nsub))
 
     def last(self, theta: np.ndarray, x: np.ndarray) -> tuple[float, float]:
         """``(f_hat_m(x), g_hat_m(x))`` (g clipped to its bounds)."""
         x = np.ascontiguousarray(x, dtype=float)      # read only: a copy is as good
         self._check(theta, x[:self.m] if x.ndim == 1 else x, self.m)
-        self._refused(self.lib.nfbc_model_last(*self._ptrs, theta.ctypes.data, x.ctypes.data,
-                                               self._fg.ctypes.data))
+        self._refused(self.lib.nfbc_model_last(self.address, theta.ctypes.data, theta.size,
+                                               x.ctypes.data, x.size, self._fg.ctypes.data))
         return float(self._fg[0]), float(self._fg[1])
 
 
 # ---- the whole step ---------------------------------------------------------------------------
-# Layouts shared with _kernel.c (enums there, same order).
-_INTS = ("m", "n", "nsub", "n_comm", "n_excite", "n_params", "nf", "n_act", "n_ref", "n_w",
-         "identify", "filter", "adapt_tracking", "normalize", "directional", "detect", "vsc",
-         "extended", "obs_model_comm", "has_bounds", "n_holdoff", "n_restart", "f_identified",
-         "g_identified", "has_active")
-_DOUBLES = ("T", "lam", "p_min", "p_max", "track_lam", "track_p_min", "track_p_max",
-            "threshold", "floor", "a_det", "ref_gain", "mu", "Gamma", "sigma", "K_min", "K_max",
-            "g_min", "sigma_gain", "u_max", "f_known", "g_known")
-_ARRAYS = ("Phi_y", "G0_y", "G1_y", "Phi_u", "G0_u", "C", "lower", "upper", "ref_a", "ref_Phi",
-           "ref_Gam", "form_z", "form_xd", "form_num", "w_const", "theta_prior", "excitation")
-_SCALARS = ("k", "y_prev", "u", "id_level", "id_quiet", "k_change", "phase", "p_dim")
+_STATE = ("xe", "theta", "P", "wy", "wu", "wr", "K", "mem", "diag", "xi")   # state arrays, as named
 PROFILE_PARTS = ("filters (2 SVF)", "regression (chain map, ANFIS regressor)", "change test",
                  "RLS (update, eigenvalue bounds)", "observer (12), RK4 sub-steps",
                  "identified system (4)", "reference and control law (13)-(15)",
@@ -204,14 +303,16 @@ class FastStep:
     system, reference, control law and adaptive bound -- on the state's own arrays, and commits
     only when it succeeds. What it does not cover it declines without touching the state (the
     first sample, the start of tracking, a detected change and the restart after it, a sensor
-    fault, any numerical failure); :meth:`Controller.step` then takes its numpy path, which is
-    the reference (tests/core/test_kernel.py: the two paths agree to 1e-12 rad over the paper
-    scenarios).
+    fault, any numerical failure, and anything out of range); :meth:`Controller.step` then takes
+    its numpy path, which is the reference (tests/core/test_kernel.py: the two paths agree to
+    1e-12 rad over the paper scenarios).
 
     Parameters
     ----------
     ctrl : Controller
         The controller whose derived constants are packed (once).
+    km : KernelModel
+        Its model descriptor.
     """
 
     def __init__(self, ctrl, km: "KernelModel"):
@@ -220,21 +321,27 @@ class FastStep:
         bs = ctrl.backstepping
         s = cfg.structure
         f, g = s.f[m - 1], s.g[m - 1]
-        ints = dict(
+        det = ctrl.detector
+        N = m + 1
+        svf_y, svf_u = (ctrl.svf_y, ctrl.svf_u) if ctrl.C is not None else (None, None)
+        z = np.zeros
+        self.excitation = np.array([ctrl.excitation(k * cfg.T) for k in range(ctrl.n_excite)],
+                                   float)
+        lib = km.lib
+        self.consts = lib.Consts()
+        _fill(self.consts, dict(
             m=m, n=ctrl.observer.n, nsub=cfg.observer_substeps, n_comm=ctrl.n_comm,
             n_excite=ctrl.n_excite, n_params=mdl.n_params, nf=mdl.nf,
             n_act=mdl.n_params if act is None else len(act), n_ref=cfg.ref_order,
             n_w=ctrl.n_w, identify=int(cfg.identify), filter=int(ctrl.C is not None),
             adapt_tracking=int(cfg.track_adapt != "none"), normalize=int(cfg.rls_normalize),
             directional=int(cfg.track_forgetting == "directional"),
-            detect=int(ctrl.detector is not None), vsc=int(bool(bs.vsc_mask[m - 1])),
+            detect=int(det is not None), vsc=int(bool(bs.vsc_mask[m - 1])),
             extended=int(cfg.extended), obs_model_comm=int(cfg.observer_model_while_commissioning),
             has_bounds=int(mdl.has_bounds), n_holdoff=getattr(ctrl, "n_holdoff", 0),
             n_restart=getattr(ctrl, "n_restart", 0),
             f_identified=int(mdl.f_net is not None), g_identified=int(mdl.g_net is not None),
-            has_active=int(act is not None))
-        det = ctrl.detector
-        dbl = dict(
+            has_active=int(act is not None), n_excitation=self.excitation.size,
             T=cfg.T, lam=cfg.lam, p_min=cfg.p_min, p_max=cfg.p_max, track_lam=cfg.track_lam,
             track_p_min=cfg.track_p_min, track_p_max=cfg.track_p_max,
             threshold=det.threshold if det else 0.0, floor=det.floor if det else 0.0,
@@ -243,47 +350,40 @@ class FastStep:
             K_min=bs.gains.K_min, K_max=bs.gains.K_max, g_min=bs.gains.g_min,
             sigma_gain=ctrl.sigma_gain, u_max=cfg.u_max,
             f_known=0.0 if isinstance(f, Identified) else f.value,
-            g_known=0.0 if isinstance(g, Identified) else g.value)
-        N = m + 1
-        svf_y, svf_u = (ctrl.svf_y, ctrl.svf_u) if ctrl.C is not None else (None, None)
-        z = np.zeros
-        exc = np.array([ctrl.excitation(k * cfg.T) for k in range(ctrl.n_excite)], float)
-        arrays = dict(
+            g_known=0.0 if isinstance(g, Identified) else g.value,
             Phi_y=svf_y.Phi if svf_y else z((N, N)), G0_y=svf_y.G0 if svf_y else z(N),
             G1_y=svf_y.G1 if svf_y else z(N), Phi_u=svf_u.Phi if svf_u else z((N, N)),
             G0_u=svf_u.G0 if svf_u else z(N), C=ctrl.C if ctrl.C is not None else z((N, N + 1)),
-            lower=mdl.lower, upper=mdl.upper, ref_a=ctrl.reference.a, ref_Phi=ctrl.reference.Phi,
-            ref_Gam=ctrl.reference.Gam, form_z=bs.form_z, form_xd=bs.form_xd,
-            form_num=bs.form_num, w_const=bs.const_w, theta_prior=ctrl.theta_prior[0],
-            excitation=exc)
-        sd = [float(dbl[k]) for k in _DOUBLES]
-        offsets = []
-        for name in _ARRAYS:
-            offsets.append(len(sd))
-            sd.extend(np.ravel(np.asarray(arrays[name], float)).tolist())
-        si = [int(ints[k]) for k in _INTS] + offsets
-        si += [int(i) for i in (act if act is not None else [])]
-        self.si = np.array(si, dtype=np.intc)
-        self.sd = np.array(sd, dtype=float)
+            lower=mdl.lower if mdl.has_bounds else [], upper=mdl.upper if mdl.has_bounds else [],
+            ref_a=ctrl.reference.a, ref_Phi=ctrl.reference.Phi, ref_Gam=ctrl.reference.Gam,
+            form_z=bs.form_z, form_xd=bs.form_xd, form_num=bs.form_num, w_const=bs.const_w,
+            theta_prior=ctrl.theta_prior[0], active=np.asarray(act if act is not None else [],
+                                                               dtype=np.int32),
+            excitation=self.excitation.ctypes.data if self.excitation.size else None))
         self.km = km
-        self.consts = np.array([km.dv.ctypes.data, km.fi.ctypes.data, km.fd.ctypes.data,
-                                km.gi.ctypes.data, km.gd.ctypes.data, self.si.ctypes.data,
-                                self.sd.ctypes.data, 0], dtype=np.uintp)
         self._profile = None
-        self.sc = np.zeros(len(_SCALARS))
-        self._fn = km.lib.nfbc_step
-        self._c, self._sc = self.consts.ctypes.data, self.sc.ctypes.data
-        self._p_dims = (ints["n_params"], ints["n_act"])   # the covariance of either phase
-        self._sizes = (ints["n"], ints["n_params"], None, N, N, cfg.ref_order, m * ctrl.n_w, m + 1,
-                       1 + 4 * m, m)
+        self._prof_addr, self._n_prof = None, 0
+        index = lib.scalars
+        self.sc = np.zeros(len(index))
+        (self._i_k, self._i_y, self._i_u, self._i_level, self._i_quiet, self._i_change,
+         self._i_phase, self._i_pdim) = (index[name] for name in (
+             "k", "y_prev", "u", "id_level", "id_quiet", "k_change", "phase", "p_dim"))
+        self._fn = lib.nfbc_step
+        self._m, self._c = km.address, ctypes.addressof(self.consts)
+        self._sc, self._n_sc = self.sc.ctypes.data, self.sc.size
+        n_act = mdl.n_params if act is None else len(act)
+        self._p_dims = (mdl.n_params, n_act)   # the covariance of either phase
+        self._sizes = (ctrl.observer.n, mdl.n_params, None, N, N, cfg.ref_order, m * ctrl.n_w,
+                       m + 1, 1 + 4 * m, m)
         self._cached = None
-        self._table = None
+        self._state = None
         self._t_addr = 0
 
     def profile(self, on: bool = True) -> None:
         """Start (reset) or stop timing the parts of every completed step (:meth:`timings`)."""
         self._profile = np.zeros(len(PROFILE_PARTS) + 1) if on else None
-        self.consts[7] = 0 if self._profile is None else self._profile.ctypes.data
+        self._prof_addr = None if self._profile is None else self._profile.ctypes.data
+        self._n_prof = 0 if self._profile is None else self._profile.size
 
     def timings(self) -> dict[str, float]:
         """Mean time per completed step of each part since :meth:`profile` [us]."""
@@ -294,15 +394,19 @@ class FastStep:
 
     @staticmethod
     def applies(ctrl) -> bool:
-        """Configurations the one-call step covers (others run the numpy path every sample)."""
+        """Configurations the one-call step covers, within the kernel's capacities (others run
+        the numpy path every sample)."""
         cfg, bs = ctrl.config, ctrl.backstepping
+        if ctrl.kernel is None:
+            return False
+        cap = ctrl.kernel.lib.capacity
         act = ctrl.active[0] if ctrl.active else None
-        return (ctrl.kernel is not None and ctrl.exact is None and bs.analytic
+        return (ctrl.exact is None and bs.analytic
                 and bs.const_w is not None and (ctrl.C is not None or not cfg.identify)
-                and len(ctrl.models) == 1 and 1 <= ctrl.models[0].n_params <= MAXP
+                and len(ctrl.models) == 1 and 1 <= ctrl.models[0].n_params <= cap["MAXP"]
                 and (act is None or 1 <= len(act) <= ctrl.models[0].n_params)
-                and ctrl.observer.n <= MAXN and ctrl.m + 1 <= MAXN
-                and 1 <= cfg.ref_order <= MAXN and 1 <= ctrl.n_w <= MAXN
+                and ctrl.observer.n <= cap["MAXN"] and ctrl.m + 1 <= cap["MAXN"]
+                and 1 <= cfg.ref_order <= cap["MAXN"] and 1 <= ctrl.n_w <= cap["MAXN"]
                 and 0 <= ctrl.n_excite <= ctrl.n_comm)
 
     def _arrays(self, state):
@@ -317,23 +421,28 @@ class FastStep:
                 or state.K is not c[6] or state.mem is not c[7] or state.diag is not c[8]
                 or state.xi is not c[9]):
             arrs = self._arrays(state)
-            if not (all(isinstance(a, np.ndarray) and a.flags.c_contiguous
-                        and a.dtype == np.float64 for a in arrs)
-                    and all(a.size == n for a, n in zip(arrs, self._sizes) if n is not None)
+            if not (all(isinstance(a, np.ndarray) for a in arrs)
+                    and all(_ready(a, a.size if n is None else n)
+                            for a, n in zip(arrs, self._sizes))
                     and arrs[2].ndim == 2 and arrs[2].shape[0] == arrs[2].shape[1]
                     and arrs[2].shape[0] in self._p_dims):
                 return None                   # not a state of this controller: the numpy path says so
-            self._cached = arrs
-            self._table = np.array([a.ctypes.data for a in arrs], dtype=np.uintp)
-            self._t_addr = self._table.ctypes.data
+            table = self.km.lib.State()
+            _fill(table, {**{name: a.ctypes.data for name, a in zip(_STATE, arrs)},
+                          **{f"n_{name}": a.size for name, a in zip(_STATE, arrs)}})
+            self._cached, self._state = arrs, table
+            self._t_addr = ctypes.addressof(table)
             self._pd = arrs[2].shape[0]
         sc = self.sc
-        sc[0], sc[1], sc[2], sc[3] = state.k, state.y_prev, state.u, state.id_level
-        sc[4], sc[5], sc[6], sc[7] = state.id_quiet, state.k_change, state.phase, self._pd
-        if self._fn(self._c, self._t_addr, self._sc, y, r):
+        sc[self._i_k], sc[self._i_y], sc[self._i_u] = state.k, state.y_prev, state.u
+        sc[self._i_level], sc[self._i_quiet] = state.id_level, state.id_quiet
+        sc[self._i_change], sc[self._i_phase], sc[self._i_pdim] = \
+            state.k_change, state.phase, self._pd
+        if self._fn(self._m, self._c, self._t_addr, self._sc, self._n_sc, y, r, self._prof_addr,
+                    self._n_prof):
             return None
-        u = float(sc[2])
-        state.id_level, state.id_quiet = float(sc[3]), int(sc[4])
+        u = float(sc[self._i_u])
+        state.id_level, state.id_quiet = float(sc[self._i_level]), int(sc[self._i_quiet])
         state.u, state.y_prev, state.y_raw = u, y, y
         state.missing = state.frozen = 0
         state.sensor_ok = 1.0

@@ -223,11 +223,10 @@ class Controller:
                 self.active.append(None)
         self.theta_prior = [mdl.theta0.copy() for mdl in self.models]
         self.kernel = None
-        if use_kernel and model is None and KernelModel.applies(s, self.models):
-            lib = load_kernel()
-            if lib is not None:
-                self.kernel = KernelModel(lib, s, self.models[0], self.observer.gain,
-                                          self.observer.jac_inv)
+        lib = load_kernel() if use_kernel and model is None else None
+        if lib is not None and KernelModel.applies(lib, s, self.models):
+            self.kernel = KernelModel(lib, s, self.models[0], self.observer.gain,
+                                      self.observer.jac_inv)
         self._change_detection_setup()
         self.fast = FastStep(self, self.kernel) if FastStep.applies(self) else None
         self._all_outputs = None               # (names, reader) of outputs(), made on first use

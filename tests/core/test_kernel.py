@@ -1,5 +1,6 @@
 """The compiled kernel gives the numpy path's numbers; speed never changes results."""
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -167,7 +168,7 @@ def test_kernel_eigenvalue_clipping_equals_numpy(n):
         bound = 8 * n * eps * np.linalg.norm(P, 2)
         expected = clip_eigenvalues(P, p_min, p_max)
         got = P.copy()
-        assert lib.nfbc_clip_eigenvalues(got.ctypes.data, n, p_min, p_max) == 0
+        assert lib.nfbc_clip_eigenvalues(got.ctypes.data, got.size, n, p_min, p_max) == 0
         np.testing.assert_allclose(got, expected, rtol=0, atol=bound)
         np.testing.assert_array_equal(got, got.T)
         # invariants: the spectrum clipped (eigenvalues are perturbed by at most the bound, Weyl)
@@ -188,7 +189,8 @@ def test_networks_beyond_the_bounds_are_refused_before_the_kernel():
         ms = MembershipSet(1, tuple(float(j) for j in range(n)), (1.0,) * n, (2.0,) * n)
         ms2 = MembershipSet(2, tuple(float(j) for j in range(n)), (1.0,) * n, (2.0,) * n)
         return AnfisSpec(premises=(ms, ms2), consequent_signals=(1,))
-    assert kernel._fits(Anfis(spec(16)))          # 256 rules
+    if lib is not None:
+        assert kernel._fits(lib, Anfis(spec(16)))     # 256 rules
     with pytest.raises(ConfigError, match=r"network has 289 rules: must have between 1 and 256"):
         spec(17)
     with pytest.raises(ConfigError, match=r"network has 12960000 rules"):   # never built
@@ -211,7 +213,8 @@ def test_more_parameters_than_the_one_call_step_holds_take_the_numpy_step():
     f4 = replace(f_m, anfis=replace(f_m.anfis, premises=(wide,)))
     cfg = replace(cfg, structure=replace(s, f=(*s.f[:-1], f4)))
     fast, ref = Controller(cfg), Controller(cfg, use_kernel=False)
-    assert fast.models[0].n_params > kernel.MAXP and fast.fast is None and fast.kernel is not None
+    assert fast.models[0].n_params > lib.capacity["MAXP"] and fast.fast is None
+    assert fast.kernel is not None
     sf, sr = fast.initial_state(), ref.initial_state()
     for y in REFERENCE["b_y"][:20]:
         uf, ur = fast.step(sf, float(y)), ref.step(sr, float(y))
@@ -270,10 +273,19 @@ def test_the_one_call_step_declines_sizes_beyond_its_buffers(name, value):
         ctrl.step(state, float(y))
     y = float(REFERENCE["b_y"][1100])
     assert ctrl.fast.step(state.copy(), y, 0.0) is not None      # the unchanged descriptor runs
-    ctrl.fast.si[kernel._INTS.index(name)] = value
+    setattr(ctrl.fast.consts, name, value)
     before = state.to_bytes()
     assert ctrl.fast.step(state, y, 0.0) is None
     assert state.to_bytes() == before
+
+
+def _refused_everywhere(km, theta, xe, T):
+    with pytest.raises(RuntimeError, match="descriptor refused"):
+        km.observer_advance(theta, xe, 0.0, 0.0, 0.0, T, 4)
+    with pytest.raises(RuntimeError, match="descriptor refused"):
+        km.model_advance(theta, xe[:4].copy(), 0.0, T, 4)
+    with pytest.raises(RuntimeError, match="descriptor refused"):
+        km.last(theta, xe)
 
 
 @needs_kernel
@@ -284,23 +296,101 @@ def test_the_model_functions_refuse_a_descriptor_beyond_their_buffers():
                             ctrl.observer.jac_inv)
     theta, xe = ctrl.models[0].theta0.copy(), np.zeros(ctrl.observer.n)
     assert km.observer_advance(theta, xe, 0.0, 0.0, 0.0, cfg.T, 4) == 0
-    for where, index, value in (("dv", 0, 16.0), ("dv", 1, 7.0), ("fi", 0, 17), ("fi", 1, 257),
-                                ("fi", 4, 9), ("fi", 5, 300)):   # m, n, premises, rules, signal, sizes
-        arr = getattr(km, where)
-        saved = arr[index]
-        arr[index] = value
+    d = km.descriptor
+    for part, name, value in ((d, "m", 16), (d, "m", 1), (d, "n", 7), (d, "has_f", 2),
+                              (d.fnet, "P", 17), (d.fnet, "R", 257), (d.fnet, "nc", 17),
+                              (d.fnet, "order", 2)):
+        saved = getattr(part, name)
+        setattr(part, name, value)
         try:
-            with pytest.raises(RuntimeError, match="descriptor refused"):
-                km.observer_advance(theta, xe, 0.0, 0.0, 0.0, cfg.T, 4)
-            with pytest.raises(RuntimeError, match="descriptor refused"):
-                km.model_advance(theta, xe[:4].copy(), 0.0, cfg.T, 4)
-            with pytest.raises(RuntimeError, match="descriptor refused"):
-                km.last(theta, xe)
+            _refused_everywhere(km, theta, xe, cfg.T)
         finally:
-            arr[index] = saved
+            setattr(part, name, saved)
+    for array, i, value in ((d.fnet.sig, 0, 9), (d.fnet.nmf, 0, 300), (d.fnet.combos, 0, 5),
+                            (d.fnet.cons_idx, 0, -1)):     # indices out of their ranges
+        saved = array[i]
+        array[i] = value
+        try:
+            _refused_everywhere(km, theta, xe, cfg.T)
+        finally:
+            array[i] = saved
+    assert km.observer_advance(theta, xe, 0.0, 0.0, 0.0, cfg.T, 4) == 0
+    # the lengths it is given are checked too (Python's checks bypassed)
+    assert lib.nfbc_observer_advance(km.address, theta.ctypes.data, theta.size - 1, xe.ctypes.data,
+                                     xe.size, 0.0, 0.0, 0.0, cfg.T, 4, 0) == 3
+    assert lib.nfbc_observer_advance(km.address, theta.ctypes.data, theta.size, xe.ctypes.data,
+                                     xe.size + 1, 0.0, 0.0, 0.0, cfg.T, 4, 0) == 3
+    assert lib.nfbc_observer_advance(km.address, theta.ctypes.data, theta.size, xe.ctypes.data,
+                                     xe.size, 0.0, 0.0, 0.0, cfg.T, 0, 0) == 3
     with pytest.raises(ValueError, match=r"theta must be a contiguous float64 array of shape"):
         km.observer_advance(theta[:-1].copy(), xe, 0.0, 0.0, 0.0, cfg.T, 4)
     with pytest.raises(ValueError, match=r"state must be a contiguous float64 array of shape"):
         km.observer_advance(theta, np.zeros(3), 0.0, 0.0, 0.0, cfg.T, 4)
     P = np.eye(65)
-    assert lib.nfbc_clip_eigenvalues(P.ctypes.data, 65, 0.01, 1e4) == 1
+    assert lib.nfbc_clip_eigenvalues(P.ctypes.data, P.size, 65, 0.01, 1e4) == 1
+    P = np.eye(4)
+    assert lib.nfbc_clip_eigenvalues(P.ctypes.data, P.size - 1, 4, 0.01, 1e4) == 1
+
+
+# ---- one declared layout, and a library that matches its source ---------------------------------
+@needs_kernel
+def test_the_layouts_are_read_from_the_library_and_checked(tmp_path):
+    """The ctypes mirrors are built from the kernel's own tables (names, offsets, sizes); a table
+    that ctypes cannot reproduce is refused (LayoutError), and so is the library."""
+    import ctypes
+
+    from fmu_src import native
+
+    assert ctypes.sizeof(lib.Consts) > 0 and lib.Model.fnet.size == ctypes.sizeof(lib.Anfis)
+    assert lib.scalars["k"] == 0 and set(lib.capacity) == {"MAXN", "MAXR", "MAXP"}
+    src = tmp_path / "_layout.c"
+    src.write_text('''#include <stdint.h>
+#include <string.h>
+typedef struct { const char *name; int32_t kind, offset, count; } nfbc_field;
+static const nfbc_field good[] = {{"a", 'i', 0, 1}, {"b", 'd', 8, 2}, {0, 0, 0, 0}};
+static const nfbc_field bad[] = {{"a", 'i', 4, 1}, {"b", 'd', 8, 2}, {0, 0, 0, 0}};
+const nfbc_field *nfbc_layout(const char *which, int32_t *size) {
+    *size = strcmp(which, "field") == 0 ? (int32_t)sizeof(nfbc_field) : 24;
+    return strcmp(which, "good") == 0 ? good : strcmp(which, "bad") == 0 ? bad : NULL; }
+''')
+    fake = ctypes.CDLL(str(native.compile_to(src, tmp_path / "_layout.so")))
+    fake.nfbc_layout.argtypes = [ctypes.c_char_p, ctypes.POINTER(ctypes.c_int32)]
+    fake.nfbc_layout.restype = ctypes.POINTER(kernel._Field)
+    good = kernel._structure(fake, "good")
+    assert good.b.offset == 8 and ctypes.sizeof(good) == 24
+    with pytest.raises(kernel.LayoutError, match=r"layout 'bad': ctypes puts \['a'\] elsewhere"):
+        kernel._structure(fake, "bad")
+    with pytest.raises(kernel.LayoutError, match="no layout 'anfis'"):   # refused by load()
+        kernel._bind(fake)
+
+
+@needs_kernel
+def test_filling_a_layout_names_every_field():
+    s = lib.State()
+    with pytest.raises(kernel.LayoutError, match=r"not filled \['n_xi', 'xi'\]"):
+        kernel._fill(s, {f: 0 for f, _ in s._fields_ if f not in ("xi", "n_xi")})
+    with pytest.raises(kernel.LayoutError, match=r"unknown \['colour'\]"):
+        kernel._fill(s, {**{f: 0 for f, _ in s._fields_}, "colour": 1})
+    c = lib.Consts()
+    values = {f: 0 for f, _ in c._fields_}
+    with pytest.raises(ValueError, match=r"ref_a has 17 values, the kernel holds 16"):
+        kernel._fill(c, {**values, "ref_a": np.zeros(17)})
+
+
+@needs_kernel
+def test_the_kernel_of_an_older_source_is_refused(tmp_path, monkeypatch):
+    """A prebuilt _kernel.so of another source (here one built from a changed source, as an FMU
+    unpacked over an older one would ship) is never loaded: compiled afresh, or the numpy path
+    without a compiler."""
+    from fmu_src import native
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    old_src = tmp_path / "_kernel.c"
+    old_src.write_text(kernel._SRC.read_text() + "\n/* an older revision */\n")
+    stale = native.compile_to(old_src, tmp_path / "_kernel.so")
+    fresh = native.load(kernel._SRC, stale)
+    assert fresh is not None and Path(fresh._name) != stale
+    assert native.loaded_build_id(fresh) == native.build_id(kernel._SRC)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "empty-cache"))
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
+    assert native.load(kernel._SRC, stale) is None

@@ -244,3 +244,39 @@ def test_plant_fmu_substeps_are_bounded():
     from plant_model.plant_slave import MAX_SUBSTEPS, SUBSTEPS_RULE
 
     assert MAX_SUBSTEPS == 100_000 and "[1, 100000]" in SUBSTEPS_RULE
+
+
+# -- build ids: a library is used only with the source and flags it was built from ----------------
+@needs_library
+def test_a_stale_prebuilt_library_is_refused_then_rebuilt_or_left_to_python(tmp_path, monkeypatch):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    src = _source(tmp_path)
+    prebuilt = native.compile_to(src, tmp_path / "prebuilt" / "_twice.so")
+    assert f"nfbc-build-id={native.build_id(src)}".encode() in prebuilt.read_bytes()
+    src.write_text(_C.replace("2.0 * x", "3.0 * x"))    # the source changed after the build
+    lib = native.load(src, prebuilt)
+    assert _twice(lib) == 63.0                          # not the stale 42: compiled afresh
+    assert native.loaded_build_id(lib) == native.build_id(src)
+    assert Path(lib._name) == native.cache_path(src)
+    src.write_text(_C.replace("2.0 * x", "4.0 * x"))
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
+    assert native.load(src, prebuilt) is None           # stale and no compiler: the Python path
+
+
+@needs_library
+def test_libraries_of_other_flags_or_without_a_build_id_are_refused(tmp_path, monkeypatch):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    src = _source(tmp_path)
+    other = native.compile_to(src, tmp_path / "o2" / "_twice.so",
+                              tuple("-O2" if f == "-O3" else f for f in native.CFLAGS))
+    plain = tmp_path / "plain" / "_twice.so"
+    plain.parent.mkdir()
+    subprocess.run([os.environ.get("CC") or "cc", *native.CFLAGS, "-o", str(plain), str(src)],
+                   check=True)
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
+    for stale in (other, plain):
+        assert native.load(src, stale) is None          # refused, and nothing to compile with
+    monkeypatch.setenv("NFBC_SANITIZE", "1")            # another flag set: another build id
+    assert native.build_id(src) != native.build_id(src, native.CFLAGS)
+    with pytest.raises(RuntimeError, match="NFBC_SANITIZE=1: no sanitizer build"):
+        native.load(src, other)
