@@ -155,21 +155,26 @@ def for_controller(sc: Scenario, ctrl: Controller, root: Path = PROJECT_ROOT,
     return replace(sc, fmus=fmus, start=tuple(start), events=tuple(events), record=rec), notes
 
 
-def _metrics(run_dir: Path, sc: Scenario, plan_events) -> dict[str, Any]:
-    """Tracking metrics recomputed from ``result.csv`` (cosim.metrics, the scenario's window)."""
+def _metrics(run_dir: Path, plan) -> dict[str, Any]:
+    """Tracking metrics recomputed from ``result.csv`` (cosim.metrics, the scenario's window),
+    ``y``, ``y_d`` and ``u`` paired by sample (cosim.master.sample_offsets)."""
     import numpy as np
 
     from . import metrics as M
+    from .master import sample_offsets
+
+    sc, plan_events = plan.scenario, plan.events
 
     data = _read(run_dir)
     names = data.dtype.names or ()
     ms = sc.metrics
     if data.size == 0 or not {ms.y, ms.y_d, ms.u} <= set(names):
         return {}
-    t = np.atleast_1d(data["time"])
-    e = np.atleast_1d(data[ms.y] - data[ms.y_d])
-    u = np.atleast_1d(data[ms.u])
-    return M.tracking_metrics(t, e, u, sorted({ev.t_applied for ev in plan_events}),
+    offsets = sample_offsets(plan)
+    t, (y, yd, u) = M.pair_samples(
+        np.atleast_1d(data["time"]), [np.atleast_1d(data[c]) for c in (ms.y, ms.y_d, ms.u)],
+        [offsets.get(c, 0) for c in (ms.y, ms.y_d, ms.u)])
+    return M.tracking_metrics(t, y - yd, u, sorted({ev.t_applied for ev in plan_events}),
                               threshold=ms.threshold, t_from=sc.metrics_from,
                               t_end=sc.stop_time)
 
@@ -233,7 +238,7 @@ def compare(sc: Scenario, names: list[str], out: Path, *, root: Path = PROJECT_R
     for name in names:
         plan = plans[name]
         outcome, summary = run(plan, out / name, engine=engine)
-        met = _metrics(out / name, plan.scenario, plan.events)
+        met = _metrics(out / name, plan)
         rows.append({"controller": name, "status": outcome.status,
                      "message": _failure_message(outcome, summary),
                      "fmu": str(plan.models[INSTANCE].path), "wall_time_s": summary["wall_time_s"],

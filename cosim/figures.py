@@ -23,10 +23,21 @@ __all__ = ["make_figures"]
 
 
 def _load(run_dir: Path) -> dict[str, np.ndarray]:
+    """The columns of ``result.csv``, paired by sample when ``summary.json`` gives the columns'
+    offsets (a Jacobi run: the controller's columns one row late; cosim.metrics.pair_samples)."""
+    from cosim.metrics import pair_samples
     from cosim.recorder import read_result
 
     data = read_result(Path(run_dir) / "result.csv")
-    return {name: np.asarray(data[name]) for name in data.dtype.names}
+    out = {name: np.atleast_1d(np.asarray(data[name])) for name in data.dtype.names}
+    try:
+        offsets = json.loads((Path(run_dir) / "summary.json").read_text())["sample_offsets"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return out
+    names = [n for n in out if n != "time"]
+    t, cols = pair_samples(out["time"], [out[n] for n in names],
+                           [int(offsets.get(n, 0)) for n in names])
+    return {"time": t, **dict(zip(names, cols))}
 
 
 def _shade(ax, t):

@@ -28,7 +28,10 @@ that has no inputs, steps after them, so that they read its value of ``t_k``.
 
 Jacobi (as libcosim). At ``t_k``, after the events: read every connected output, set every input,
 read the row, then every FMU steps. Each FMU sees the others' outputs of ``t_k``, so a controller's
-``u`` reaches the plant one step later than with Gauss-Seidel.
+``u`` reaches the plant one step later than with Gauss-Seidel. The row of ``t_k`` then holds a
+sampled (discrete-output) FMU's values of its sample ``t_(k-1)`` beside the plant's of ``t_k``;
+:func:`sample_offsets` says so per column (``summary.json``: ``sample_offsets``), and the summary's
+metrics pair the values of the same sample (cosim.metrics.pair_samples).
 
 Events: at the first grid point ``t_k >= t_event``, before the transfers of ``t_k``; the row at
 ``t_k`` shows the new value.
@@ -52,7 +55,8 @@ from typing import Any, Callable
 
 from .scenario import ModelInfo, Plan, ScenarioError, VarRef
 
-__all__ = ["RunFailure", "RunOutcome", "FmuInstance", "run_fmpy", "run", "summarise"]
+__all__ = ["RunFailure", "RunOutcome", "FmuInstance", "run_fmpy", "run", "summarise",
+           "sample_offsets"]
 
 _STATUS = ["ok", "warning", "discard", "error", "fatal", "pending"]
 _FMI2_ERROR, _FMI2_FATAL = 3, 4
@@ -590,6 +594,38 @@ def _post_step_readers(plan: Plan) -> set[str]:
     return {a.instance for a, b in plan.connections if pos[b.instance] > pos[a.instance]}
 
 
+def sample_offsets(plan: Plan) -> dict[str, int]:
+    """Per recorded column: row ``k`` holds its value of sample ``t_(k + offset)``.
+
+    An output is read either before its FMU's ``doStep(t_k, h)`` (Jacobi, FMPy's or libcosim's:
+    every FMU; Gauss-Seidel: the FMUs not in :func:`_post_step_readers`) or after it. A continuous
+    output is the value at the time it is read: ``t_k`` before the step (0), ``t_(k+1)`` after it
+    (+1). A discrete output (a sampled controller's ``u``, ``y_d``) changes only in a ``doStep``,
+    where it takes the sample of the communication point the step starts from: after
+    ``doStep(t_k)`` it is the sample of ``t_k`` (0), before it the sample of ``t_(k-1)`` (-1). An
+    input holds what its connection set at ``t_k``, its source's value (the source's offset); an
+    unconnected input or a parameter is 0. cosim.metrics.pair_samples uses these to pair ``y`` with
+    ``y_d`` of the same sample, whatever the algorithm (Gauss-Seidel: all 0).
+    """
+    post = _post_step_readers(plan) if plan.algorithm == "gauss-seidel" else set()
+    source = {(b.instance, b.name): a for a, b in plan.connections}
+
+    def offset(r: VarRef) -> int:
+        if r.causality == "input":
+            src = source.get((r.instance, r.name))
+            return 0 if src is None else offset(src)
+        if r.causality not in ("output", "local"):
+            return 0                                # parameters: constant within the run
+        after = r.instance in post
+        if r.variability == "continuous":
+            return 1 if after else 0
+        if r.variability == "discrete":
+            return 0 if after else -1
+        return 0
+
+    return {column: offset(r) for column, r in plan.record}
+
+
 def _early_readers(plan: Plan, w: _Wiring, post: set[str]) -> set[str]:
     """Gauss-Seidel: the instances whose row values, read before their doStep, may as well be read
     at the start of the step: each recorded variable is a parameter, or an output whose declared
@@ -837,7 +873,10 @@ def summarise(plan: Plan, recorder: Any, outcome: RunOutcome, engine: str,
     """The content of ``summary.json``.
 
     ``metrics`` are :func:`cosim.metrics.tracking_metrics` of the columns named in the scenario's
-    ``[metrics]`` (e = y - y_d) from ``metrics.from_time`` on; ``wall_time_s`` is the wall-clock
+    ``[metrics]`` (e = y - y_d) from ``metrics.from_time`` on, each value paired with those of the
+    same sample (``sample_offsets``: per column, row ``k`` holds sample ``t_(k + offset)``, see
+    :func:`sample_offsets`; with Jacobi a sampled controller's columns are one row late, and the
+    last sample, whose controller values were never read, is left out); ``wall_time_s`` is the wall-clock
     time of the engine (loading, initialisation, stepping, recording); ``real_time_factor`` is
     simulated seconds per wall-clock second (> 1: faster than real time).
     """
@@ -850,8 +889,11 @@ def summarise(plan: Plan, recorder: Any, outcome: RunOutcome, engine: str,
     t_end = sc.stop_time if outcome.status == "ok" else (
         (t[-1] + sc.step) if t is not None and t.size else None)
     applied = [ev for ev in plan.events if ev.k <= outcome.steps_completed]
+    offsets = sample_offsets(plan)
     if y is not None and yd is not None and u is not None:
-        met = M.tracking_metrics(t, y - yd, u, sorted({ev.t_applied for ev in applied}),
+        ts, (ys, yds, us) = M.pair_samples(t, (y, yd, u),
+                                           [offsets.get(c, 0) for c in (ms.y, ms.y_d, ms.u)])
+        met = M.tracking_metrics(ts, ys - yds, us, sorted({ev.t_applied for ev in applied}),
                                  threshold=ms.threshold, t_from=sc.metrics_from, t_end=t_end)
     else:
         missing = [c for c, a in ((ms.y, y), (ms.y_d, yd), (ms.u, u)) if a is None]
@@ -878,6 +920,7 @@ def summarise(plan: Plan, recorder: Any, outcome: RunOutcome, engine: str,
         "events": [{"time": ev.time, "applied_at": ev.t_applied, "set": ev.target.qualified,
                     "value": ev.value} for ev in plan.events],
         "metrics": met,
+        "sample_offsets": offsets,
         "wall_time_s": wall_time,
         "simulated_s": simulated,
         "real_time_factor": (simulated / wall_time) if wall_time > 0 else None,

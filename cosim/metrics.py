@@ -17,6 +17,13 @@ Definitions used throughout the project (``summary.json``, tests, figures):
   ``0.0`` if ``|e|`` never reaches the threshold in that interval, ``None`` if it has not settled
   by the end of the interval.
 
+Pairing: every figure pairs values of the same sample. A row of ``result.csv`` holds each FMU's
+values as the master read them at ``t_k``, and with the Jacobi algorithm (FMPy's or libcosim's) a
+sampled controller's outputs are read before its step from ``t_k``, i.e. its sample of ``t_(k-1)``:
+row ``k`` holds ``y(t_k)`` beside ``y_d`` and ``u`` of ``t_(k-1)``. :func:`pair_samples` takes
+each column's offset (row ``k`` holds sample ``t_(k + offset)``; ``cosim.master.sample_offsets``)
+and returns the columns aligned on their samples.
+
 All functions take plain sequences or numpy arrays and never mutate them.
 """
 from __future__ import annotations
@@ -33,6 +40,7 @@ __all__ = [
     "recovery_time",
     "recovery_times",
     "tracking_metrics",
+    "pair_samples",
 ]
 
 _TIME_EPS = 1e-9
@@ -196,3 +204,40 @@ def tracking_metrics(
     rec = recovery_times(ts, es, evs, threshold)
     out["recovery"] = [{"event_time": te, "recovery_s": r} for te, r in zip(evs, rec)]
     return out
+
+
+def pair_samples(
+    time: Sequence[float] | np.ndarray,
+    columns: Sequence[Sequence[float] | np.ndarray],
+    offsets: Sequence[int],
+) -> tuple[np.ndarray, list[np.ndarray]]:
+    """The columns re-indexed by sample: entry ``j`` of each is its value of sample ``t_j``.
+
+    Parameters
+    ----------
+    time : array, shape (n,)
+        The row times ``t_k``.
+    columns : sequence of arrays, each shape (n,)
+        Recorded columns.
+    offsets : sequence of int
+        Per column: row ``k`` holds its value of sample ``t_(k + offset)`` (0: the row's own
+        sample; -1: the previous sample, as a sampled FMU read before its step).
+
+    Returns
+    -------
+    time : ndarray
+        ``t_j`` for the samples every column holds (those at the ends that some column did not
+        record are left out: with an offset of -1, the last row's sample).
+    columns : list of ndarray
+        The columns at those samples.
+    """
+    t = np.asarray(time, dtype=float)
+    cols = [np.asarray(c, dtype=float) for c in columns]
+    if len(cols) != len(offsets) or any(c.shape != t.shape for c in cols) or t.ndim != 1:
+        raise ValueError("pair_samples: one offset per column, every column as long as time")
+    n = t.size
+    lo = max([0, *offsets])
+    hi = min([n, *(n + d for d in offsets)])       # samples j in [lo, hi)
+    if hi <= lo:
+        return t[:0], [c[:0] for c in cols]
+    return t[lo:hi], [c[lo - d:hi - d] for c, d in zip(cols, offsets)]

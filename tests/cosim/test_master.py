@@ -315,3 +315,59 @@ def test_prepared_fmi_calls_equal_fmpys_wrappers(standins, write_scenario, tmp_p
     assert runs[True][1] == "error" and "fmi2DoStep" in runs[True][2]
     header = runs[True][0].decode().splitlines()[0]
     assert header == '"time","f.y","n","mode","src.y","u"'
+
+
+# ---- the summary pairs values of the same sample ------------------------------------------------
+def _echo_text(**kw) -> str:
+    """The loop with the controller echoing its sample, u_k = y_k - 1 (K = -1, r = 1), and the
+    metrics' y_d the controller's output: paired by sample, e = y_k - u_k = 1 in every row."""
+    return loop_text(K=-1.0, **kw).replace('y_d = "y_meas"', 'y_d = "u"')
+
+
+@pytest.mark.parametrize("algorithm,engine", [("gauss-seidel", "fmpy"), ("jacobi", "fmpy"),
+                                              ("jacobi", "libcosim")])
+def test_the_summary_pairs_y_with_the_controller_values_of_the_same_sample(
+        standins, write_scenario, tmp_path, algorithm, engine):
+    """With Jacobi (FMPy or libcosim) the row of t_k holds the controller's sample of t_(k-1)
+    (read before its step): the metrics pair y(t_k) with the controller's sample of t_k, from the
+    next row. Unpaired, e = y_k - u_(k-1) = 1 + (y_k - y_(k-1)) would be off by h |u| (1-2 %)."""
+    if engine == "libcosim":
+        pytest.importorskip("libcosimpy")
+    outcome, summary, res = run_text(_echo_text(), standins, write_scenario,
+                                     tmp_path / engine, algorithm=algorithm, engine=engine)
+    assert outcome.status == "ok"
+    lag = {"gauss-seidel": 0, "jacobi": -1}[algorithm]
+    assert summary["sample_offsets"] == {"y": 0, "u": lag, "u_in": lag, "y_meas": 0,
+                                         "t_last": 0}
+    m = summary["metrics"]
+    assert m["samples"] == 100 + lag                  # Jacobi: the last sample's u never read
+    for key in ("rms_e", "max_abs_e", "rms_e_last_20s", "max_abs_e_last_20s"):
+        if m[key] is not None:
+            assert m[key] == pytest.approx(1.0, rel=0, abs=1e-12), key
+    unpaired = res["y"] - res["u"]
+    if lag:                                           # what the rows hold side by side
+        assert np.max(np.abs(unpaired - 1.0)) > 1e-3
+
+
+def test_sample_offsets_follow_variability_and_read_time():
+    from types import SimpleNamespace
+
+    from cosim.master import sample_offsets
+    from cosim.scenario import VarRef
+
+    def ref(inst, name, causality, variability):
+        return VarRef(inst, name, 0, "Real", causality, variability)
+
+    y = ref("plant", "y", "output", "continuous")
+    u = ref("ctrl", "u", "output", "discrete")
+    u_in = ref("plant", "u", "input", "continuous")
+    k = ref("ctrl", "K", "parameter", "tunable")
+    rec = (("y", y), ("u", u), ("u_in", u_in), ("K", k))
+    conn = ((y, ref("ctrl", "y", "input", "continuous")), (u, u_in))
+    gs = SimpleNamespace(algorithm="gauss-seidel", order=("ctrl", "plant"), connections=conn,
+                         record=rec)
+    assert sample_offsets(gs) == {"y": 0, "u": 0, "u_in": 0, "K": 0}
+    gs_plant_first = SimpleNamespace(**{**vars(gs), "order": ("plant", "ctrl")})
+    assert sample_offsets(gs_plant_first) == {"y": 1, "u": -1, "u_in": -1, "K": 0}
+    jac = SimpleNamespace(**{**vars(gs), "algorithm": "jacobi"})
+    assert sample_offsets(jac) == {"y": 0, "u": -1, "u_in": -1, "K": 0}

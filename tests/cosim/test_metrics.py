@@ -56,3 +56,22 @@ def test_tracking_metrics_windows_and_from_time():
 def test_tracking_metrics_rejects_mismatched_shapes():
     with pytest.raises(ValueError, match="one length"):
         M.tracking_metrics([0.0, 1.0], [0.0], [0.0, 1.0])
+
+
+def test_pair_samples_aligns_columns_by_their_offsets():
+    t = np.arange(6) * 0.1
+    y = np.arange(6.0)                 # row k: sample k
+    late = np.arange(6.0) - 1.0        # row k: sample k - 1 (a sampled FMU read before its step)
+    early = np.arange(6.0) + 1.0       # row k: sample k + 1 (continuous, read after its step)
+    ts, (a, b) = M.pair_samples(t, [y, late], [0, -1])
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(ts, t[:5]) and np.testing.assert_array_equal(a, y[:5])
+    ts, (a, b, c) = M.pair_samples(t, [y, late, early], [0, -1, 1])
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(a, c)
+    np.testing.assert_array_equal(ts, t[1:5])
+    ts, (a,) = M.pair_samples(t, [y], [0])
+    np.testing.assert_array_equal(a, y) and np.testing.assert_array_equal(ts, t)
+    assert M.pair_samples(t[:1], [y[:1]], [-1])[0].size == 0
+    with pytest.raises(ValueError):
+        M.pair_samples(t, [y], [0, 1])
