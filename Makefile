@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test bench venv clean
+.PHONY: demo test bench venv clean sanitize
 
 venv: $(STAMP)
 
@@ -19,6 +19,21 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q
+
+# AddressSanitizer + UndefinedBehaviorSanitizer build of every C part (fmu_src/native.py builds them
+# with SANITIZE_FLAGS under NFBC_SANITIZE=1), run over their tests; any report stops the run.
+# Python itself is not instrumented: gcc's ASan runtime is preloaded, and leak detection (the
+# interpreter's own) is off. To add a C part: list it in tests/reliability/test_sanitizer.py
+# (C_PARTS) and its tests here.
+SANITIZE_TESTS := tests/reliability/test_sanitizer.py tests/core/test_kernel.py \
+                  tests/plant/test_native_plant.py tests/cosim/test_csv_format.py
+# tests of those files that run no C of the project (kept short: about a minute in all)
+SANITIZE_SKIP  := not test_numpy_path_reproduces_the_recorded_trajectory
+sanitize: $(STAMP)
+	NFBC_SANITIZE=1 LD_PRELOAD="$$($(CC) -print-file-name=libasan.so)" \
+	ASAN_OPTIONS=detect_leaks=0:abort_on_error=1 \
+	UBSAN_OPTIONS=halt_on_error=1:print_stacktrace=1 \
+	$(PY) -m pytest -q -p no:cacheprovider -k "$(SANITIZE_SKIP)" $(SANITIZE_TESTS)
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench.py

@@ -876,9 +876,9 @@ def summarise(plan: Plan, recorder: Any, outcome: RunOutcome, engine: str,
     ``[metrics]`` (e = y - y_d) from ``metrics.from_time`` on, each value paired with those of the
     same sample (``sample_offsets``: per column, row ``k`` holds sample ``t_(k + offset)``, see
     :func:`sample_offsets`; with Jacobi a sampled controller's columns are one row late, and the
-    last sample, whose controller values were never read, is left out); ``wall_time_s`` is the wall-clock
-    time of the engine (loading, initialisation, stepping, recording); ``real_time_factor`` is
-    simulated seconds per wall-clock second (> 1: faster than real time).
+    last sample, whose controller values were never read, is left out); ``wall_time_s`` is the
+    wall-clock time of the engine (loading, initialisation, stepping, recording);
+    ``real_time_factor`` is simulated seconds per wall-clock second (> 1: faster than real time).
     """
     from . import metrics as M
 

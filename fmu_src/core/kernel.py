@@ -144,7 +144,8 @@ def _bind(lib):
         "nfbc_model_advance": [P, P, I32, P, I32, D, D, I32],   # model, theta, n, xi, n, u, T, nsub
         "nfbc_model_last": [P, P, I32, P, I32, P],              # model, theta, n, x, n, fg[2]
         "nfbc_clip_eigenvalues": [P, I32, I32, D, D],           # P, its length, n, p_min, p_max
-        "nfbc_step": [P, P, P, P, I32, D, D, P, I32],           # model, consts, state, sc, n, y, r, prof, n
+        # model, consts, state, scalars and their count, y, r, profile and its length
+        "nfbc_step": [P, P, P, P, I32, D, D, P, I32],
     }
     for name, argtypes in signatures.items():
         fn = getattr(lib, name)

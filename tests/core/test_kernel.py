@@ -385,6 +385,7 @@ def test_the_kernel_of_an_older_source_is_refused(tmp_path, monkeypatch):
     from fmu_src import native
 
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    monkeypatch.delenv("NFBC_SANITIZE", raising=False)   # the loader's own fall back to None
     old_src = tmp_path / "_kernel.c"
     old_src.write_text(kernel._SRC.read_text() + "\n/* an older revision */\n")
     stale = native.compile_to(old_src, tmp_path / "_kernel.so")

@@ -136,13 +136,20 @@ def test_nfbc_kernel_0_runs_the_python_path(tmp_path):
 def test_no_compiler_runs_the_python_path(tmp_path):
     if _native.PREBUILT.is_file():
         pytest.skip("a prebuilt plant_model/_plant.so is in the working tree")
-    got = _run(_PROBE, CC=str(tmp_path / "no-such-cc"), XDG_CACHE_HOME=str(tmp_path / "cache"))
+    got = _run(_PROBE, CC=str(tmp_path / "no-such-cc"), XDG_CACHE_HOME=str(tmp_path / "cache"),
+               NFBC_SANITIZE="0")
     assert got["library"] is False
     x = np.array([0.4, -2.0, 3.0, 10.0])
     assert got["fj"] == flexible_joint.step_python(x, 2.0, 0.01, FlexibleJointParams()).tolist()
 
 
 # -- fmu_src/native.py ---------------------------------------------------------------------------
+@pytest.fixture
+def release(monkeypatch):
+    """The loader's own behaviour (fall backs to None), also under make sanitize, where
+    NFBC_SANITIZE=1 turns them into errors; what these tests compile is not the project's C."""
+    monkeypatch.delenv("NFBC_SANITIZE", raising=False)
+
 
 _C = "double nfbc_test_twice(double x) { return 2.0 * x; }\n"
 
@@ -163,7 +170,7 @@ def _twice(lib) -> float:
 
 
 @needs_library
-def test_native_load_compiles_into_the_cache_keyed_by_content(tmp_path, monkeypatch):
+def test_native_load_compiles_into_the_cache_keyed_by_content(tmp_path, monkeypatch, release):
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
     src = _source(tmp_path)
     lib = native.load(src)
@@ -177,7 +184,7 @@ def test_native_load_compiles_into_the_cache_keyed_by_content(tmp_path, monkeypa
 
 
 @needs_library
-def test_native_load_prefers_a_loadable_prebuilt_library(tmp_path, monkeypatch):
+def test_native_load_prefers_a_loadable_prebuilt_library(tmp_path, monkeypatch, release):
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
     src = _source(tmp_path)
     prebuilt = native.compile_to(src, tmp_path / "prebuilt" / "_twice.so")
@@ -192,7 +199,7 @@ def test_native_load_prefers_a_loadable_prebuilt_library(tmp_path, monkeypatch):
 
 @needs_library
 def test_native_load_falls_back_to_a_private_directory_when_the_cache_is_unwritable(
-        tmp_path, monkeypatch):
+        tmp_path, monkeypatch, release):
     blocker = tmp_path / "cache-is-a-file"
     blocker.write_text("")  # XDG_CACHE_HOME/nfbc cannot be created under a file
     monkeypatch.setenv("XDG_CACHE_HOME", str(blocker))
@@ -200,7 +207,8 @@ def test_native_load_falls_back_to_a_private_directory_when_the_cache_is_unwrita
     assert lib is not None and _twice(lib) == 42.0
 
 
-def test_native_load_returns_none_without_compiler_or_when_disabled(tmp_path, monkeypatch):
+def test_native_load_returns_none_without_compiler_or_when_disabled(
+        tmp_path, monkeypatch, release):
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
     src = _source(tmp_path)
     monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
@@ -211,7 +219,7 @@ def test_native_load_returns_none_without_compiler_or_when_disabled(tmp_path, mo
     assert not native.enabled()
 
 
-def test_native_compile_to_reports_a_compiler_error(tmp_path, monkeypatch):
+def test_native_compile_to_reports_a_compiler_error(tmp_path, monkeypatch, release):
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
     src = tmp_path / "broken.c"
     src.write_text("this is not C\n")
@@ -248,7 +256,8 @@ def test_plant_fmu_substeps_are_bounded():
 
 # -- build ids: a library is used only with the source and flags it was built from ----------------
 @needs_library
-def test_a_stale_prebuilt_library_is_refused_then_rebuilt_or_left_to_python(tmp_path, monkeypatch):
+def test_a_stale_prebuilt_library_is_refused_then_rebuilt_or_left_to_python(
+        tmp_path, monkeypatch, release):
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
     src = _source(tmp_path)
     prebuilt = native.compile_to(src, tmp_path / "prebuilt" / "_twice.so")
@@ -264,7 +273,8 @@ def test_a_stale_prebuilt_library_is_refused_then_rebuilt_or_left_to_python(tmp_
 
 
 @needs_library
-def test_libraries_of_other_flags_or_without_a_build_id_are_refused(tmp_path, monkeypatch):
+def test_libraries_of_other_flags_or_without_a_build_id_are_refused(
+        tmp_path, monkeypatch, release):
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
     src = _source(tmp_path)
     other = native.compile_to(src, tmp_path / "o2" / "_twice.so",
