@@ -35,7 +35,7 @@ import numpy as np
 from fmu_src.fmi_support import tunable
 from pythonfmu.enums import Fmi2Causality
 
-from .plant_slave import PlantSlave
+from .plant_slave import MAX_SUBSTEPS, PlantSlave
 from .dc_motor_arm import DcMotorArmParams, exact_model, step, to_normal_form
 
 __all__ = ["DcMotorArm"]
@@ -114,6 +114,7 @@ class DcMotorArm(PlantSlave):
                         unit=list(_STATE_UNITS),
                         description=[f"initial x{i + 1}: {n}" for i, n in enumerate(_STATE_NAMES)])
         self.integer("substeps", causality=PAR, variability=tunable(False), min=1,
+                     max=MAX_SUBSTEPS,
                      description="classical RK4 sub-steps per 0.01 s: a communication step h "
                                  "takes ceil(h substeps / 0.01 s) equal sub-steps, at least one")
 

@@ -22,7 +22,14 @@ from fmu_src.fmi_support import ProjectSlave
 
 from .stepping import substeps_for
 
-__all__ = ["PlantSlave"]
+__all__ = ["PlantSlave", "MAX_SUBSTEPS"]
+
+# RK4 sub-steps per 0.01 s: 10^5 are 1e-7 s each, where the truncation error (~ (h/n)^4) is far
+# below rounding; more only cost time (10^5 take about 10 ms in C, 1 s in Python, per 0.01 s).
+MAX_SUBSTEPS = 100_000
+SUBSTEPS_RULE = (f"must be an integer in [1, {MAX_SUBSTEPS}] (RK4 sub-steps per 0.01 s; beyond "
+                 "that they add only rounding and time)")
+
 
 class _Parameter:
     """Class attribute holding one plant parameter per instance; assigning it sets ``_params_dirty``.
@@ -74,8 +81,9 @@ class PlantSlave(ProjectSlave):
         self._p = self._params()
         self._params_dirty = False
         substeps = self.substeps
-        if isinstance(substeps, bool) or int(substeps) != substeps or substeps < 1:
-            raise ValueError(f"plant parameter substeps={substeps!r}: must be an integer >= 1")
+        if (isinstance(substeps, bool) or int(substeps) != substeps
+                or not 1 <= substeps <= MAX_SUBSTEPS):
+            raise ValueError(f"plant parameter substeps={substeps!r}: {SUBSTEPS_RULE}")
         self.substeps = int(substeps)
         x0 = np.array(self.x0, dtype=float)
         for i, value in enumerate(x0.tolist(), start=1):

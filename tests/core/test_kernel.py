@@ -1,5 +1,6 @@
 """The compiled kernel gives the numpy path's numbers; speed never changes results."""
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -167,7 +168,7 @@ def test_kernel_eigenvalue_clipping_equals_numpy(n):
         bound = 8 * n * eps * np.linalg.norm(P, 2)
         expected = clip_eigenvalues(P, p_min, p_max)
         got = P.copy()
-        assert lib.nfbc_clip_eigenvalues(got.ctypes.data, n, p_min, p_max) == 0
+        assert lib.nfbc_clip_eigenvalues(got.ctypes.data, got.size, n, p_min, p_max) == 0
         np.testing.assert_allclose(got, expected, rtol=0, atol=bound)
         np.testing.assert_array_equal(got, got.T)
         # invariants: the spectrum clipped (eigenvalues are perturbed by at most the bound, Weyl)
@@ -178,16 +179,46 @@ def test_kernel_eigenvalue_clipping_equals_numpy(n):
         np.testing.assert_allclose(Qi.T @ got @ Qi, np.diag(w[inside]), rtol=0, atol=2 * bound)
 
 
-def test_networks_beyond_the_kernel_buffers_are_left_to_numpy():
-    """17 x 17 = 289 grid rules exceed the kernel's 256: the kernel declines the network."""
+def test_networks_beyond_the_bounds_are_refused_before_the_kernel():
+    """17 x 17 = 289 grid rules exceed the design bound (256, the kernel's MAXR too): refused by
+    the configuration, naming the bound, before any rule table is built."""
     from fmu_src.core.anfis import Anfis, AnfisSpec, MembershipSet
+    from fmu_src.core.errors import ConfigError
 
-    def net(n):
+    def spec(n):
         ms = MembershipSet(1, tuple(float(j) for j in range(n)), (1.0,) * n, (2.0,) * n)
         ms2 = MembershipSet(2, tuple(float(j) for j in range(n)), (1.0,) * n, (2.0,) * n)
-        return Anfis(AnfisSpec(premises=(ms, ms2), consequent_signals=(1,)))
-    assert kernel._fits(net(16))              # 256 rules
-    assert not kernel._fits(net(17))          # 289 rules
+        return AnfisSpec(premises=(ms, ms2), consequent_signals=(1,))
+    if lib is not None:
+        assert kernel._fits(lib, Anfis(spec(16)))     # 256 rules
+    with pytest.raises(ConfigError, match=r"network has 289 rules: must have between 1 and 256"):
+        spec(17)
+    with pytest.raises(ConfigError, match=r"network has 12960000 rules"):   # never built
+        AnfisSpec(premises=tuple(MembershipSet(s, (0.0,) * 60, (1.0,) * 60, (2.0,) * 60)
+                                 for s in range(1, 5)))
+
+
+@needs_kernel
+def test_more_parameters_than_the_one_call_step_holds_take_the_numpy_step():
+    """65..256 consequent parameters are valid but exceed the one-call step's MAXP = 64: that
+    controller has no FastStep (its observer still runs in the kernel) and steps like numpy."""
+    cfg = default_config()
+    s = cfg.structure
+    from dataclasses import replace
+    f_m = s.f[-1]
+    prem = f_m.anfis.premises[0]
+    n = 14          # 14 rules x 5 consequents = 70 parameters of f4, + g4's
+    wide = replace(prem, centers=tuple(np.linspace(-2, 2, n)), widths=(0.3,) * n,
+                   exponents=(2.0,) * n)
+    f4 = replace(f_m, anfis=replace(f_m.anfis, premises=(wide,)))
+    cfg = replace(cfg, structure=replace(s, f=(*s.f[:-1], f4)))
+    fast, ref = Controller(cfg), Controller(cfg, use_kernel=False)
+    assert fast.models[0].n_params > lib.capacity["MAXP"] and fast.fast is None
+    assert fast.kernel is not None
+    sf, sr = fast.initial_state(), ref.initial_state()
+    for y in REFERENCE["b_y"][:20]:
+        uf, ur = fast.step(sf, float(y)), ref.step(sr, float(y))
+        assert uf == pytest.approx(ur, rel=1e-12, abs=1e-14)
 
 
 @needs_kernel
@@ -225,3 +256,142 @@ def test_kernel_flags_do_not_change_the_bits(tmp_path, monkeypatch):
         state = ctrl.initial_state()
         return [ctrl.step(state, float(y)) for y in REFERENCE["b_y"][:1500]]
     assert controls(kernel._bind(ctypes.CDLL(str(out)))) == controls(lib)
+
+
+# ---- the kernel checks the sizes it is given against its buffers --------------------------------
+@needs_kernel
+@pytest.mark.parametrize("name,value", [("n_ref", 20), ("n_ref", 17), ("n_w", 17), ("n_w", 0),
+                                        ("n_params", 65), ("m", 16), ("n", 17), ("nsub", 0),
+                                        ("n_act", 65), ("nf", 3)])
+def test_the_one_call_step_declines_sizes_beyond_its_buffers(name, value):
+    """Whatever the descriptor says, the kernel writes nothing beyond its buffers: it declines
+    (the step is the numpy path's, the state untouched). ref_order = 20 once wrote 160 bytes past
+    a 16-double stack buffer."""
+    ctrl = Controller(default_config())
+    state = ctrl.initial_state()
+    for y in REFERENCE["b_y"][:1100]:
+        ctrl.step(state, float(y))
+    y = float(REFERENCE["b_y"][1100])
+    assert ctrl.fast.step(state.copy(), y, 0.0) is not None      # the unchanged descriptor runs
+    setattr(ctrl.fast.consts, name, value)
+    before = state.to_bytes()
+    assert ctrl.fast.step(state, y, 0.0) is None
+    assert state.to_bytes() == before
+
+
+def _refused_everywhere(km, theta, xe, T):
+    with pytest.raises(RuntimeError, match="descriptor refused"):
+        km.observer_advance(theta, xe, 0.0, 0.0, 0.0, T, 4)
+    with pytest.raises(RuntimeError, match="descriptor refused"):
+        km.model_advance(theta, xe[:4].copy(), 0.0, T, 4)
+    with pytest.raises(RuntimeError, match="descriptor refused"):
+        km.last(theta, xe)
+
+
+@needs_kernel
+def test_the_model_functions_refuse_a_descriptor_beyond_their_buffers():
+    cfg = default_config()
+    ctrl = Controller(cfg, use_kernel=False)
+    km = kernel.KernelModel(lib, cfg.structure, ctrl.models[0], ctrl.observer.gain,
+                            ctrl.observer.jac_inv)
+    theta, xe = ctrl.models[0].theta0.copy(), np.zeros(ctrl.observer.n)
+    assert km.observer_advance(theta, xe, 0.0, 0.0, 0.0, cfg.T, 4) == 0
+    d = km.descriptor
+    for part, name, value in ((d, "m", 16), (d, "m", 1), (d, "n", 7), (d, "has_f", 2),
+                              (d.fnet, "P", 17), (d.fnet, "R", 257), (d.fnet, "nc", 17),
+                              (d.fnet, "order", 2)):
+        saved = getattr(part, name)
+        setattr(part, name, value)
+        try:
+            _refused_everywhere(km, theta, xe, cfg.T)
+        finally:
+            setattr(part, name, saved)
+    for array, i, value in ((d.fnet.sig, 0, 9), (d.fnet.nmf, 0, 300), (d.fnet.combos, 0, 5),
+                            (d.fnet.cons_idx, 0, -1)):     # indices out of their ranges
+        saved = array[i]
+        array[i] = value
+        try:
+            _refused_everywhere(km, theta, xe, cfg.T)
+        finally:
+            array[i] = saved
+    assert km.observer_advance(theta, xe, 0.0, 0.0, 0.0, cfg.T, 4) == 0
+    # the lengths it is given are checked too (Python's checks bypassed)
+    assert lib.nfbc_observer_advance(km.address, theta.ctypes.data, theta.size - 1, xe.ctypes.data,
+                                     xe.size, 0.0, 0.0, 0.0, cfg.T, 4, 0) == 3
+    assert lib.nfbc_observer_advance(km.address, theta.ctypes.data, theta.size, xe.ctypes.data,
+                                     xe.size + 1, 0.0, 0.0, 0.0, cfg.T, 4, 0) == 3
+    assert lib.nfbc_observer_advance(km.address, theta.ctypes.data, theta.size, xe.ctypes.data,
+                                     xe.size, 0.0, 0.0, 0.0, cfg.T, 0, 0) == 3
+    with pytest.raises(ValueError, match=r"theta must be a contiguous float64 array of shape"):
+        km.observer_advance(theta[:-1].copy(), xe, 0.0, 0.0, 0.0, cfg.T, 4)
+    with pytest.raises(ValueError, match=r"state must be a contiguous float64 array of shape"):
+        km.observer_advance(theta, np.zeros(3), 0.0, 0.0, 0.0, cfg.T, 4)
+    P = np.eye(65)
+    assert lib.nfbc_clip_eigenvalues(P.ctypes.data, P.size, 65, 0.01, 1e4) == 1
+    P = np.eye(4)
+    assert lib.nfbc_clip_eigenvalues(P.ctypes.data, P.size - 1, 4, 0.01, 1e4) == 1
+
+
+# ---- one declared layout, and a library that matches its source ---------------------------------
+@needs_kernel
+def test_the_layouts_are_read_from_the_library_and_checked(tmp_path):
+    """The ctypes mirrors are built from the kernel's own tables (names, offsets, sizes); a table
+    that ctypes cannot reproduce is refused (LayoutError), and so is the library."""
+    import ctypes
+
+    from fmu_src import native
+
+    assert ctypes.sizeof(lib.Consts) > 0 and lib.Model.fnet.size == ctypes.sizeof(lib.Anfis)
+    assert lib.scalars["k"] == 0 and set(lib.capacity) == {"MAXN", "MAXR", "MAXP"}
+    src = tmp_path / "_layout.c"
+    src.write_text('''#include <stdint.h>
+#include <string.h>
+typedef struct { const char *name; int32_t kind, offset, count; } nfbc_field;
+static const nfbc_field good[] = {{"a", 'i', 0, 1}, {"b", 'd', 8, 2}, {0, 0, 0, 0}};
+static const nfbc_field bad[] = {{"a", 'i', 4, 1}, {"b", 'd', 8, 2}, {0, 0, 0, 0}};
+const nfbc_field *nfbc_layout(const char *which, int32_t *size) {
+    *size = strcmp(which, "field") == 0 ? (int32_t)sizeof(nfbc_field) : 24;
+    return strcmp(which, "good") == 0 ? good : strcmp(which, "bad") == 0 ? bad : NULL; }
+''')
+    fake = ctypes.CDLL(str(native.compile_to(src, tmp_path / "_layout.so")))
+    fake.nfbc_layout.argtypes = [ctypes.c_char_p, ctypes.POINTER(ctypes.c_int32)]
+    fake.nfbc_layout.restype = ctypes.POINTER(kernel._Field)
+    good = kernel._structure(fake, "good")
+    assert good.b.offset == 8 and ctypes.sizeof(good) == 24
+    with pytest.raises(kernel.LayoutError, match=r"layout 'bad': ctypes puts \['a'\] elsewhere"):
+        kernel._structure(fake, "bad")
+    with pytest.raises(kernel.LayoutError, match="no layout 'anfis'"):   # refused by load()
+        kernel._bind(fake)
+
+
+@needs_kernel
+def test_filling_a_layout_names_every_field():
+    s = lib.State()
+    with pytest.raises(kernel.LayoutError, match=r"not filled \['n_xi', 'xi'\]"):
+        kernel._fill(s, {f: 0 for f, _ in s._fields_ if f not in ("xi", "n_xi")})
+    with pytest.raises(kernel.LayoutError, match=r"unknown \['colour'\]"):
+        kernel._fill(s, {**{f: 0 for f, _ in s._fields_}, "colour": 1})
+    c = lib.Consts()
+    values = {f: 0 for f, _ in c._fields_}
+    with pytest.raises(ValueError, match=r"ref_a has 17 values, the kernel holds 16"):
+        kernel._fill(c, {**values, "ref_a": np.zeros(17)})
+
+
+@needs_kernel
+def test_the_kernel_of_an_older_source_is_refused(tmp_path, monkeypatch):
+    """A prebuilt _kernel.so of another source (here one built from a changed source, as an FMU
+    unpacked over an older one would ship) is never loaded: compiled afresh, or the numpy path
+    without a compiler."""
+    from fmu_src import native
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    monkeypatch.delenv("NFBC_SANITIZE", raising=False)   # the loader's own fall back to None
+    old_src = tmp_path / "_kernel.c"
+    old_src.write_text(kernel._SRC.read_text() + "\n/* an older revision */\n")
+    stale = native.compile_to(old_src, tmp_path / "_kernel.so")
+    fresh = native.load(kernel._SRC, stale)
+    assert fresh is not None and Path(fresh._name) != stale
+    assert native.loaded_build_id(fresh) == native.build_id(kernel._SRC)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "empty-cache"))
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
+    assert native.load(kernel._SRC, stale) is None

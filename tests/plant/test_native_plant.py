@@ -136,13 +136,20 @@ def test_nfbc_kernel_0_runs_the_python_path(tmp_path):
 def test_no_compiler_runs_the_python_path(tmp_path):
     if _native.PREBUILT.is_file():
         pytest.skip("a prebuilt plant_model/_plant.so is in the working tree")
-    got = _run(_PROBE, CC=str(tmp_path / "no-such-cc"), XDG_CACHE_HOME=str(tmp_path / "cache"))
+    got = _run(_PROBE, CC=str(tmp_path / "no-such-cc"), XDG_CACHE_HOME=str(tmp_path / "cache"),
+               NFBC_SANITIZE="0")
     assert got["library"] is False
     x = np.array([0.4, -2.0, 3.0, 10.0])
     assert got["fj"] == flexible_joint.step_python(x, 2.0, 0.01, FlexibleJointParams()).tolist()
 
 
 # -- fmu_src/native.py ---------------------------------------------------------------------------
+@pytest.fixture
+def release(monkeypatch):
+    """The loader's own behaviour (fall backs to None), also under make sanitize, where
+    NFBC_SANITIZE=1 turns them into errors; what these tests compile is not the project's C."""
+    monkeypatch.delenv("NFBC_SANITIZE", raising=False)
+
 
 _C = "double nfbc_test_twice(double x) { return 2.0 * x; }\n"
 
@@ -163,7 +170,7 @@ def _twice(lib) -> float:
 
 
 @needs_library
-def test_native_load_compiles_into_the_cache_keyed_by_content(tmp_path, monkeypatch):
+def test_native_load_compiles_into_the_cache_keyed_by_content(tmp_path, monkeypatch, release):
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
     src = _source(tmp_path)
     lib = native.load(src)
@@ -177,7 +184,7 @@ def test_native_load_compiles_into_the_cache_keyed_by_content(tmp_path, monkeypa
 
 
 @needs_library
-def test_native_load_prefers_a_loadable_prebuilt_library(tmp_path, monkeypatch):
+def test_native_load_prefers_a_loadable_prebuilt_library(tmp_path, monkeypatch, release):
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
     src = _source(tmp_path)
     prebuilt = native.compile_to(src, tmp_path / "prebuilt" / "_twice.so")
@@ -192,7 +199,7 @@ def test_native_load_prefers_a_loadable_prebuilt_library(tmp_path, monkeypatch):
 
 @needs_library
 def test_native_load_falls_back_to_a_private_directory_when_the_cache_is_unwritable(
-        tmp_path, monkeypatch):
+        tmp_path, monkeypatch, release):
     blocker = tmp_path / "cache-is-a-file"
     blocker.write_text("")  # XDG_CACHE_HOME/nfbc cannot be created under a file
     monkeypatch.setenv("XDG_CACHE_HOME", str(blocker))
@@ -200,7 +207,8 @@ def test_native_load_falls_back_to_a_private_directory_when_the_cache_is_unwrita
     assert lib is not None and _twice(lib) == 42.0
 
 
-def test_native_load_returns_none_without_compiler_or_when_disabled(tmp_path, monkeypatch):
+def test_native_load_returns_none_without_compiler_or_when_disabled(
+        tmp_path, monkeypatch, release):
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
     src = _source(tmp_path)
     monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
@@ -211,7 +219,7 @@ def test_native_load_returns_none_without_compiler_or_when_disabled(tmp_path, mo
     assert not native.enabled()
 
 
-def test_native_compile_to_reports_a_compiler_error(tmp_path, monkeypatch):
+def test_native_compile_to_reports_a_compiler_error(tmp_path, monkeypatch, release):
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
     src = tmp_path / "broken.c"
     src.write_text("this is not C\n")
@@ -221,3 +229,64 @@ def test_native_compile_to_reports_a_compiler_error(tmp_path, monkeypatch):
         native.compile_to(src, tmp_path / "broken.so")
     assert not list(tmp_path.glob("broken.so*"))  # no partial output left
     assert native.load(src) is None
+
+
+@needs_library
+@pytest.mark.parametrize("function,n_c,n_x", [("nfbc_flexible_joint_step", 9, 4),
+                                              ("nfbc_dc_motor_arm_step", 6, 3)])
+def test_the_c_steps_refuse_buffers_that_are_not_their_sizes(function, n_c, n_x):
+    import ctypes
+
+    fn = getattr(_native.library(), function)
+    c = (ctypes.c_double * 16)(*([1.0] * 16))
+    x = (ctypes.c_double * 16)(*([0.5] * 16))
+    assert fn(c, n_c, x, n_x, 0.0, 0.01, 2) == 0
+    before = list(x)
+    for args in ((n_c + 1, n_x, 2), (n_c, n_x + 1, 2), (n_c - 1, n_x, 2), (n_c, n_x, 0),
+                 (n_c, n_x, -5)):
+        assert fn(c, args[0], x, args[1], 0.0, 0.01, args[2]) == 1
+        assert list(x) == before
+
+
+def test_plant_fmu_substeps_are_bounded():
+    from plant_model.plant_slave import MAX_SUBSTEPS, SUBSTEPS_RULE
+
+    assert MAX_SUBSTEPS == 100_000 and "[1, 100000]" in SUBSTEPS_RULE
+
+
+# -- build ids: a library is used only with the source and flags it was built from ----------------
+@needs_library
+def test_a_stale_prebuilt_library_is_refused_then_rebuilt_or_left_to_python(
+        tmp_path, monkeypatch, release):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    src = _source(tmp_path)
+    prebuilt = native.compile_to(src, tmp_path / "prebuilt" / "_twice.so")
+    assert f"nfbc-build-id={native.build_id(src)}".encode() in prebuilt.read_bytes()
+    src.write_text(_C.replace("2.0 * x", "3.0 * x"))    # the source changed after the build
+    lib = native.load(src, prebuilt)
+    assert _twice(lib) == 63.0                          # not the stale 42: compiled afresh
+    assert native.loaded_build_id(lib) == native.build_id(src)
+    assert Path(lib._name) == native.cache_path(src)
+    src.write_text(_C.replace("2.0 * x", "4.0 * x"))
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
+    assert native.load(src, prebuilt) is None           # stale and no compiler: the Python path
+
+
+@needs_library
+def test_libraries_of_other_flags_or_without_a_build_id_are_refused(
+        tmp_path, monkeypatch, release):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    src = _source(tmp_path)
+    other = native.compile_to(src, tmp_path / "o2" / "_twice.so",
+                              tuple("-O2" if f == "-O3" else f for f in native.CFLAGS))
+    plain = tmp_path / "plain" / "_twice.so"
+    plain.parent.mkdir()
+    subprocess.run([os.environ.get("CC") or "cc", *native.CFLAGS, "-o", str(plain), str(src)],
+                   check=True)
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
+    for stale in (other, plain):
+        assert native.load(src, stale) is None          # refused, and nothing to compile with
+    monkeypatch.setenv("NFBC_SANITIZE", "1")            # another flag set: another build id
+    assert native.build_id(src) != native.build_id(src, native.CFLAGS)
+    with pytest.raises(RuntimeError, match="NFBC_SANITIZE=1: no sanitizer build"):
+        native.load(src, other)
