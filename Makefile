@@ -26,7 +26,8 @@ test: $(STAMP)
 # interpreter's own) is off. To add a C part: list it in tests/reliability/test_sanitizer.py
 # (C_PARTS) and its tests here.
 SANITIZE_TESTS := tests/reliability/test_sanitizer.py tests/core/test_kernel.py \
-                  tests/plant/test_native_plant.py tests/cosim/test_csv_format.py
+                  tests/plant/test_native_plant.py tests/cosim/test_csv_format.py \
+                  tests/reliability/test_parameters_hypothesis.py::test_the_kernel_and_the_numpy_path_take_the_same_step
 # tests of those files that run no C of the project (kept short: about a minute in all)
 SANITIZE_SKIP  := not test_numpy_path_reproduces_the_recorded_trajectory
 sanitize: $(STAMP)

@@ -6,7 +6,10 @@ Reference, Excitation, StateVariableFilter, MembershipSet, Identified, PlantStru
   fmi2ExitInitializationMode (fmi2Fatal in pythonfmu 0.7.0) with a logged message naming the
   parameter;
 * any valid set initialises (core: Controller(...) and a first step; FMU: initialisation and a
-  first step with a finite u).
+  first step with a finite u);
+* the compiled kernel and the numpy path take the same step, over random configurations the
+  kernel covers up to every bound (m, ref_order, VSC weights, rules), states and measurements
+  (test_the_kernel_and_the_numpy_path_take_the_same_step, which ``make sanitize`` also runs).
 
 RULES below is the table of every parameter's rule, one entry per model-description parameter
 (test_every_parameter_of_the_model_description_has_a_rule fails when a parameter is added without
@@ -14,16 +17,20 @@ one). Values the core got wrong when these were written are kept out of the prop
 tests at the end (KNOWN), so that fixing them shows up.
 
 FMU examples cost an instance each (3-60 ms), core examples about 1 ms: 60 FMU examples in all,
-2,300 core ones (about 6 s together). Generation is derandomised (the same examples every run).
+2,300 core ones (about 6 s together); the kernel property 30 examples, a few controller steps each
+(about 25 s, most of it the numpy steps of 256-parameter networks). Generation is derandomised
+(the same examples every run).
 """
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 
 import pytest
 from fmpy.fmi1 import FMICallException
-from hypothesis import HealthCheck, assume, given, settings
+import numpy as np
+from hypothesis import HealthCheck, assume, event, given, settings
 from hypothesis import strategies as st
 
 from fmu_src.core.configs import default_config
@@ -140,7 +147,8 @@ RULES: dict[str, Rule] = {
     **{f"L[{i}]": Rule(None, _hurwitz_invalid(), ("L=",)) for i in range(1, 6)},
     # the FMU's L has m + 1 = 5 gains: extended=False (4 gains) cannot be valid (KNOWN below)
     "extended": Rule(st.just(True), None),
-    "observer_substeps": Rule(st.integers(1, 20), st.integers(-2**31, 0)),
+    "observer_substeps": Rule(st.integers(1, 20), st.one_of(st.integers(-2**31, 0),
+                                                            st.integers(1001, 2**31 - 1))),
     "observer_model_while_commissioning": Rule(st.booleans(), None),
     "as_printed": Rule(st.booleans(), None),
     **{f"{v}[{i}]": Rule(pos(1e-3, 1e4), nonpos())
@@ -167,14 +175,17 @@ RULES: dict[str, Rule] = {
     "u_max": Rule(st.one_of(pos(1e-3, 1e6), st.just(INF)),
                   st.one_of(st.just(0.0), st.floats(max_value=0.0, allow_infinity=True,
                                                     allow_nan=False))),
-    "max_missing": Rule(st.integers(0, 10_000), st.integers(-2**31, -1)),
-    "id_recover": Rule(st.integers(0, 10_000), st.integers(-2**31, -1)),
+    "max_missing": Rule(st.integers(0, 100_000), st.one_of(st.integers(-2**31, -1),
+                                                           st.integers(100_001, 2**31 - 1))),
+    "id_recover": Rule(st.integers(0, 100_000), st.one_of(st.integers(-2**31, -1),
+                                                          st.integers(100_001, 2**31 - 1))),
     "stuck_time": Rule(pos(1e-3, 1e4), nonpos()),
     "stuck_motion": Rule(pos(1e-6, 1e3), nonpos()),
     "ref_source": Rule(st.sampled_from(["internal", "external"]),
                        text_not_in({"internal", "external"})),
-    # no upper bound on ref_order today: 10^5 tries to allocate 75 GiB (docs/reliability.md)
-    "ref_order": Rule(st.integers(1, 8), st.integers(-2**31, 0)),
+    # every order up to the bound (16); beyond it refused (10^5 once tried to allocate 74 GiB)
+    "ref_order": Rule(st.integers(1, 16), st.one_of(st.integers(-2**31, 0),
+                                                    st.integers(17, 2**31 - 1))),
     "ref_pole": Rule(pos(1e-3, 1e3), nonpos()),
     "ref_gain": Rule(st.one_of(finite(1e-6, 1e6), finite(-1e6, -1e-6)),
                      st.one_of(st.just(0.0), NONFINITE)),
@@ -199,9 +210,9 @@ RULES: dict[str, Rule] = {
     "excitation_omega_max": Rule(st.floats(min_value=D["excitation_omega_min"], max_value=1e4),
                                  st.one_of(below(D["excitation_omega_min"]), NONFINITE),
                                  ("excitation_omega",)),
-    "excitation_n": Rule(st.integers(1, 40), st.integers(-2**31, 0)),
-    # a negative seed is refused by numpy without the parameter's name (KNOWN below)
-    "excitation_seed": Rule(st.integers(0, 2**31 - 1), None),
+    "excitation_n": Rule(st.integers(1, 40), st.one_of(st.integers(-2**31, 0),
+                                                       st.integers(1001, 2**31 - 1))),
+    "excitation_seed": Rule(st.integers(0, 2**31 - 1), st.integers(-2**31, -1)),
     "bias_amplitude": Rule(finite(), NONFINITE),
     "bias_period": Rule(pos(1e-2, 1e4), nonpos()),
     "excitation_taper": Rule(st.floats(min_value=0.0, max_value=1e3),
@@ -328,13 +339,207 @@ def test_core_refuses_every_invalid_value_naming_the_parameter(case):
 @settings(max_examples=800, **CORE_SETTINGS)
 @given(values=valid_set())
 def test_core_initialises_every_valid_set(values):
+    """Every valid set initialises and its first step gives a finite u: no exception at all (a
+    ControllerError here would be a valid configuration the controller cannot start with)."""
     ctrl = Controller(DEFAULT.with_parameters(values))
     state = ctrl.initial_state()
-    try:
-        u = ctrl.step(state, 0.0, 0.0)
-    except ControllerError:        # a legitimate runtime refusal (e.g. gains that overflow u)
+    u = ctrl.step(state, 0.0, 0.0)
+    assert math.isfinite(u) and state.k == 1
+
+
+def test_every_integer_parameter_has_its_range_in_the_model_description(unpacked):
+    from fmu_src.core.limits import BOUNDS
+
+    _dir, md = unpacked["controller"]
+    ints = [v for v in md.modelVariables if v.causality == "parameter" and v.type == "Integer"]
+    assert ints
+    for v in ints:
+        b = BOUNDS[v.name]
+        assert (v.min, v.max) == (str(b.lo), str(b.hi)), v.name
+
+
+# ---------------------------------------------------------------------------------------------
+# the compiled kernel against the numpy path, up to every bound
+# ---------------------------------------------------------------------------------------------
+KERNEL_SETTINGS = dict(max_examples=30, deadline=None, derandomize=True,
+                       suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+
+
+def _up_to(lo: int, hi: int):
+    """Integers in [lo, hi], the bound itself drawn often."""
+    return st.one_of(st.just(hi), st.integers(lo, hi))
+
+
+@st.composite
+def _network(draw, m: int, max_params: int):
+    """The identified f_m: order 0 or 1 (consequents on up to all m states), up to 256 rules
+    (grid or paired premises on up to 4 states), at most ``max_params`` parameters."""
+    from fmu_src.core.anfis import AnfisSpec, MembershipSet
+
+    order = draw(st.sampled_from([0, 1]))
+    cons = ()
+    if order == 1:
+        cons = tuple(sorted(draw(st.permutations(range(1, m + 1)))[:draw(_up_to(0, m))]))
+    max_rules = min(256, max_params // (len(cons) + 1))
+    rules = draw(_up_to(1, max_rules))
+    n_premises = draw(st.integers(0 if rules == 1 else 1, min(m, 4)))
+    mode = draw(st.sampled_from(["grid", "paired"])) if n_premises else "grid"
+    if mode == "paired":
+        sizes = [min(rules, 256 // n_premises)] * n_premises
+    elif n_premises == 1:
+        sizes = [rules]
+    else:
+        sizes = draw(st.lists(st.integers(1, 16), min_size=n_premises, max_size=n_premises))
+        while math.prod(sizes) > max_rules:
+            sizes[sizes.index(max(sizes))] -= 1
+    signals = draw(st.lists(st.integers(1, m), min_size=n_premises, max_size=n_premises))
+    premises = tuple(
+        MembershipSet(sig, tuple(float(c) for c in np.linspace(-2.0, 2.0, n)),
+                      (draw(st.floats(0.3, 3.0)),) * n,
+                      (draw(st.sampled_from([1.0, 1.5, 2.0, 3.0])),) * n)
+        for sig, n in zip(signals, sizes))
+    return AnfisSpec(premises=premises, rules=mode, consequent_signals=cons, order=order,
+                     output_scale=draw(st.sampled_from([1.0, 10.0, 100.0])))
+
+
+@st.composite
+def kernel_case(draw):
+    """A valid configuration the kernel covers (a known chain, the last equation identified),
+    drawn up to every bound: m <= 15, ref_order <= 16, VSC weights <= 16, rules <= 256,
+    parameters <= 64 (the one-call step) or <= 256 (the observer, identified system and f_hat in
+    the kernel, the rest numpy); a number of samples to run first and the measurements."""
+    from math import comb
+
+    from fmu_src.core.anfis import AnfisSpec
+    from fmu_src.core.configs import ControllerConfig
+    from fmu_src.core.structure import Identified, Known, PlantStructure
+
+    m = draw(_up_to(2, 15))
+    g_identified = draw(st.booleans())
+    budget = draw(st.sampled_from([64, 256])) - int(g_identified)
+    f = Identified(draw(_network(m, budget)))
+    g = (Identified(AnfisSpec(order=0, output_scale=10.0), prior=10.0, lower=1.0, upper=100.0)
+         if g_identified else Known(draw(st.floats(1.0, 50.0))))
+    structure = PlantStructure(
+        m=m, f=tuple(Known(draw(st.floats(-0.5, 0.5))) for _ in range(m - 1)) + (f,),
+        g=tuple(Known(draw(st.floats(0.5, 2.0))) for _ in range(m - 1)) + (g,))
+    n_w, ref_order, n = draw(_up_to(1, 16)), draw(_up_to(1, 16)), m + 1
+    # a short run for the large networks: their numpy steps (P up to 256 x 256) take the time
+    pole = draw(st.floats(0.5, 3.0))
+    n_comm = draw(st.integers(5, 30) if budget <= 64 else st.integers(3, 5))
+    cfg = ControllerConfig(
+        name="kernel-property", structure=structure,
+        # the high-gain observer scales its gains by eta^-m: kept within 1e6
+        eta=draw(st.floats(max(0.01, 10 ** (-6 / m)), 1.0)),
+        L=tuple(float(comb(n, k)) for k in range(1, n + 1)),
+        c=(2.0,) * m, mu=(5.0,) * m, Gamma=(1.0,) * m, sigma=(0.1,) * m, g_U=(1.0,) * m,
+        vsc_steps=(m,), vsc_weights=tuple(draw(st.floats(0.0, 2.0)) for _ in range(n_w)),
+        ref_order=ref_order, ref_pole=pole, ref_gain=pole ** ref_order, ref_amplitude=0.5,
+        ref_period=draw(st.sampled_from([0.2, 0.5, 2.0])),
+        commissioning_time=n_comm * 0.01, settle_time=draw(st.integers(0, n_comm)) * 0.01,
+        track_adapt=draw(st.sampled_from(["all", "f", "constants", "constants+g", "none"])),
+        track_forgetting=draw(st.sampled_from(["exponential", "directional"])),
+        rls_normalize=draw(st.booleans()), change_threshold=draw(st.sampled_from([0.0, 3.0])),
+        observer_substeps=draw(st.integers(1, 6)), g_min=0.5, K_max=50.0, excitation_rms=0.1,
+        K0=draw(st.floats(0.0, 5.0)),         # the VSC term acts from the first sample
+        P0=draw(st.sampled_from([1.0, 1e2, 1e4])), p_max=1e4)
+    # the compared samples: one while commissioning, one while tracking (the first samples of
+    # each phase are the numpy path's in both)
+    compare = (draw(st.integers(1, n_comm - 1)),
+               draw(st.integers(n_comm + 1, n_comm + (15 if budget <= 64 else 2))))
+    steps = compare[1]
+    rng = np.random.default_rng(draw(st.integers(0, 2**16)))
+    k = np.arange(steps + 1)
+    ys = (draw(st.floats(0.01, 1.0)) * np.sin(draw(st.floats(0.5, 20.0)) * 0.01 * k
+                                             + draw(st.floats(0.0, 6.3)))
+          + draw(st.floats(0.0, 1e-3)) * rng.standard_normal(steps + 1))
+    return cfg, [float(y) for y in ys], compare
+
+
+_STATE_ARRAYS = ("xe", "wy", "wu", "wr", "K", "mem", "xi", "diag", "theta", "P")
+EPS = np.finfo(float).eps
+
+
+@pytest.mark.skipif(__import__("fmu_src.core.kernel", fromlist=["load"]).load() is None,
+                    reason="no C compiler: only the numpy path runs")
+@settings(**KERNEL_SETTINGS)
+@given(case=kernel_case())
+def test_the_kernel_and_the_numpy_path_take_the_same_step(case):
+    """From the same state (reached by running the configuration on random measurements, one
+    sample compared while commissioning and one while tracking), the controller with its
+    compiled kernel and the numpy path take the same step: u, and every array of the state, or
+    both fail alike.
+
+    The bound. Both compute the same real numbers; they differ by the rounding of sums taken in
+    another order (numpy's BLAS, LAPACK's eigensolver against the kernel's left-to-right loops
+    and QL), each a few eps relative to the magnitudes summed. So the difference is bounded by
+    the effect of perturbing what the step starts from by a few eps: measured here by a third
+    step, of the numpy path from the state and y changed by 4 eps relative entry by entry, and
+    allowed 16 times that effect, plus 1e-12 of u (of 1 below 1) and of each array's largest
+    entry. In a well-conditioned step this is 1e-12 relative; where the step amplifies rounding
+    (high-gain observers of order 15, an a-priori error phi.theta - y that cancels many digits)
+    it grows with it. States whose estimate diverged (|theta| > 1e8) are not compared."""
+    cfg, ys, compare = case
+    fast, ref = Controller(cfg), Controller(cfg, use_kernel=False)
+    assert fast.kernel is not None and ref.kernel is None
+    state = fast.initial_state()
+    compared = 0
+    for k, y in enumerate(ys):
+        if k in compare and np.nanmax(np.abs(state.theta[0])) <= 1e8:
+            _same_step(fast, ref, state, y)
+            compared += 1
+        try:
+            fast.step(state, y)
+        except ControllerError:
+            break                        # the configuration failed: no later sample to compare
+    assume(compared > 0)
+
+
+def _same_step(fast, ref, state, y):
+    """One sample from copies of ``state``: the kernel's step against the numpy path's."""
+    cfg, m, net = fast.config, fast.m, fast.models[0]
+    event(f"{'one-call step' if fast.fast is not None else 'kernel observer and model'}, "
+          f"{'tracking' if state.k > fast.n_comm else 'commissioning'}")
+    for name, value, bound in (("m", m, 15), ("ref_order", cfg.ref_order, 16),
+                               ("VSC weights", fast.n_w, 16),
+                               ("rules", net.f_net.n_rules, 256)):
+        if value == bound:
+            event(f"{name} at its bound")
+    # the numpy step from the state and y changed by 4 eps relative, entry by entry (random
+    # signs): how far rounding-sized differences in what the step starts from carry
+    rng = np.random.default_rng(state.k)
+    probe = state.copy()
+    for a in (probe.xe, probe.wy, probe.wu, probe.wr, probe.K, probe.xi, probe.theta[0]):
+        a *= 1 + 4 * EPS * rng.choice([-1.0, 1.0], a.shape)
+    d = 1 + 4 * EPS * rng.choice([-1.0, 1.0], probe.P[0].shape[0])
+    probe.P[0][:] = d[:, None] * probe.P[0] * d[None, :]          # still symmetric
+    states, us = [state.copy(), state.copy(), probe], []
+    for ctrl, s, y_in in ((fast, states[0], y), (ref, states[1], y),
+                          (ref, states[2], y * (1 + 4 * EPS))):
+        try:
+            us.append(ctrl.step(s, y_in))
+        except ControllerError as exc:
+            us.append(exc)
+    uf, ur, ud = us
+    if any(isinstance(u, ControllerError) for u in us[:2]):
+        assert type(uf) is type(ur), (uf, ur)
         return
-    assert math.isfinite(u)
+    sf, sr, sd = states
+    probed = not isinstance(ud, ControllerError)
+    bound = 1e-12 * max(1.0, abs(ur)) + (16 * abs(ud - ur) if probed else 0.0)
+    assert abs(uf - ur) <= bound, (uf, ur, bound)
+    for name in _STATE_ARRAYS:
+        a, b, c = (getattr(x, name) for x in (sf, sr, sd))
+        a, b, c = (a[0], b[0], c[0]) if name in ("theta", "P") else (a, b, c)
+        finite = np.isfinite(b)
+        assert np.array_equal(np.isnan(a), np.isnan(b)), name
+        if not finite.any():
+            continue
+        atol = 1e-12 * max(1.0, np.max(np.abs(b[finite])))
+        if probed and c.shape == b.shape and np.isfinite(c[finite]).all():
+            atol += 16 * np.max(np.abs(c[finite] - b[finite]))
+        assert np.max(np.abs(a[finite] - b[finite])) <= atol, (name, a, b, atol)
+    assert (sf.k, sf.phase, sf.id_quiet) == (sr.k, sr.phase, sr.id_quiet)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -412,8 +617,16 @@ def test_known_negative_excitation_seed_is_refused_by_name():
     assert _refused_naming({"excitation_seed": -1}, "excitation_seed")
 
 
-def test_known_consistent_g4_bounds_are_accepted_in_any_order():
-    Controller(DEFAULT.with_parameters({"g4.lower": 2e5, "g4.upper": 3e5, "g4.prior": 2.5e5}))
+@pytest.mark.parametrize("order", list(itertools.permutations(("g4.lower", "g4.upper",
+                                                                "g4.prior"))))
+def test_known_consistent_g4_bounds_are_accepted_in_any_order(order):
+    """Bounds and prior moved together out of the default's range (lower above the default upper
+    bound): accepted whatever order the host sets them in, and all three applied."""
+    wanted = {"g4.lower": 2e5, "g4.upper": 3e5, "g4.prior": 2.5e5}
+    cfg = DEFAULT.with_parameters({name: wanted[name] for name in order})
+    g4 = cfg.structure.g[3]
+    assert (g4.lower, g4.upper, g4.prior) == (2e5, 3e5, 2.5e5)
+    assert Controller(cfg).models[0].theta0[-1] * g4.anfis.output_scale == 2.5e5
 
 
 def test_known_extended_false_is_refused_by_name():
@@ -424,17 +637,25 @@ def test_known_infinite_commissioning_time_is_refused_by_name():
     assert _refused_naming({"commissioning_time": INF}, "commissioning_time")
 
 
-def test_known_large_bell_exponent_fails_as_a_controller_error():
-    ctrl = Controller(DEFAULT.with_parameters({**{f"f4.b[1,{j}]": 256.0 for j in range(1, 6)},
-                                               "commissioning_time": 0.0, "settle_time": 0.0}))
-    try:
-        ctrl.step(ctrl.initial_state(), 0.0)
-    except ControllerError:
-        pass
+@pytest.mark.parametrize("use_kernel", [True, False])
+def test_known_large_bell_exponent_fails_as_a_controller_error(use_kernel):
+    """b = 256 once overflowed t**b (OverflowError). Now the memberships are crisp: inside the
+    premise range the controller steps (finite u); outside it every membership underflows to 0
+    and the step fails as a ControllerError saying so, the state untouched."""
+    values = {**{f"f4.b[1,{j}]": 256.0 for j in range(1, 6)},
+              "commissioning_time": 0.0, "settle_time": 0.0}
+    ctrl = Controller(DEFAULT.with_parameters(values), use_kernel=use_kernel)
+    state = ctrl.initial_state()
+    us = [ctrl.step(state, y) for y in (0.0, 0.01, 0.02, 0.5, -0.9)]   # within +-1.5 rad
+    assert all(math.isfinite(u) for u in us) and state.k == 5
+    before = state.to_bytes()
+    with pytest.raises(ControllerError, match="firing strengths vanish"):
+        ctrl.step(state, 5.0)                   # 3.5 rad beyond the outermost centre (1.5)
+    assert state.to_bytes() == before
 
 
 def test_known_cases_are_kept_out_of_the_properties():
     """The strategies above exclude exactly the KNOWN values (so the properties stay green)."""
-    assert RULES["excitation_seed"].invalid is None and RULES["extended"].invalid is None
+    assert RULES["extended"].invalid is None
     with pytest.raises(ConfigError):                   # the rest of u_max's rule holds
         Controller(DEFAULT.with_parameters({"u_max": 0.0}))
