@@ -134,8 +134,8 @@ def _bind(lib):
                         Consts=_structure(lib, "step"), State=_structure(lib, "state"))
     fields, size_sc = _table(lib, "scalars")
     k.scalars = {f.name.decode(): f.offset // 8 for f in fields}
-    if sorted(k.scalars.values()) != list(range(len(fields))) or size_sc != 8 * len(fields):
-        raise LayoutError("_kernel: the scalars are not consecutive doubles")
+    if k.scalars != {name: i for i, name in enumerate(SCALARS)} or size_sc != 8 * len(SCALARS):
+        raise LayoutError(f"_kernel: the scalars are {k.scalars}, not {SCALARS} (doubles)")
     k.capacity = {f.name.decode(): f.count for f in _table(lib, "capacities")[0]}
     P, I32, D = ctypes.c_void_p, ctypes.c_int32, ctypes.c_double
     signatures = {
@@ -289,6 +289,8 @@ class KernelModel:
 
 # ---- the whole step ---------------------------------------------------------------------------
 _STATE = ("xe", "theta", "P", "wy", "wu", "wr", "K", "mem", "diag", "xi")   # state arrays, as named
+# the step's scalars in the order FastStep.step writes them (checked against the library's table)
+SCALARS = ("k", "y_prev", "u", "id_level", "id_quiet", "k_change", "phase", "p_dim")
 PROFILE_PARTS = ("filters (2 SVF)", "regression (chain map, ANFIS regressor)", "change test",
                  "RLS (update, eigenvalue bounds)", "observer (12), RK4 sub-steps",
                  "identified system (4)", "reference and control law (13)-(15)",
@@ -364,14 +366,10 @@ class FastStep:
         self.km = km
         self._profile = None
         self._prof_addr, self._n_prof = None, 0
-        index = lib.scalars
-        self.sc = np.zeros(len(index))
-        (self._i_k, self._i_y, self._i_u, self._i_level, self._i_quiet, self._i_change,
-         self._i_phase, self._i_pdim) = (index[name] for name in (
-             "k", "y_prev", "u", "id_level", "id_quiet", "k_change", "phase", "p_dim"))
+        self.sc = np.zeros(len(SCALARS))         # in the order of SCALARS (the library's, checked)
         self._fn = lib.nfbc_step
         self._m, self._c = km.address, ctypes.addressof(self.consts)
-        self._sc, self._n_sc = self.sc.ctypes.data, self.sc.size
+        self._sc = self.sc.ctypes.data
         n_act = mdl.n_params if act is None else len(act)
         self._p_dims = (mdl.n_params, n_act)   # the covariance of either phase
         self._sizes = (ctrl.observer.n, mdl.n_params, None, N, N, cfg.ref_order, m * ctrl.n_w,
@@ -435,15 +433,13 @@ class FastStep:
             self._t_addr = ctypes.addressof(table)
             self._pd = arrs[2].shape[0]
         sc = self.sc
-        sc[self._i_k], sc[self._i_y], sc[self._i_u] = state.k, state.y_prev, state.u
-        sc[self._i_level], sc[self._i_quiet] = state.id_level, state.id_quiet
-        sc[self._i_change], sc[self._i_phase], sc[self._i_pdim] = \
-            state.k_change, state.phase, self._pd
-        if self._fn(self._m, self._c, self._t_addr, self._sc, self._n_sc, y, r, self._prof_addr,
+        sc[0], sc[1], sc[2], sc[3] = state.k, state.y_prev, state.u, state.id_level
+        sc[4], sc[5], sc[6], sc[7] = state.id_quiet, state.k_change, state.phase, self._pd
+        if self._fn(self._m, self._c, self._t_addr, self._sc, 8, y, r, self._prof_addr,
                     self._n_prof):
             return None
-        u = float(sc[self._i_u])
-        state.id_level, state.id_quiet = float(sc[self._i_level]), int(sc[self._i_quiet])
+        u = float(sc[2])
+        state.id_level, state.id_quiet = float(sc[3]), int(sc[4])
         state.u, state.y_prev, state.y_raw = u, y, y
         state.missing = state.frozen = 0
         state.sensor_ok = 1.0
