@@ -33,7 +33,8 @@ valgrind: $(STAMP)
 # sanitizers (tests/fmu/test_c_host.py::test_sanitizer_build_of_host_and_binary).
 SANITIZE_TESTS := tests/reliability/test_sanitizer.py tests/core/test_kernel.py \
                   tests/plant/test_native_plant.py tests/cosim/test_csv_format.py \
-                  tests/fmu/test_c_host.py::test_sanitizer_build_of_host_and_binary
+                  tests/fmu/test_c_host.py::test_sanitizer_build_of_host_and_binary \
+                  tests/reliability/test_parameters_hypothesis.py::test_the_kernel_and_the_numpy_path_take_the_same_step
 # tests of those files that run no C of the project (kept short: about a minute in all)
 SANITIZE_SKIP  := not test_numpy_path_reproduces_the_recorded_trajectory
 sanitize: $(STAMP)
