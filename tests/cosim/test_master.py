@@ -365,9 +365,14 @@ def test_sample_offsets_follow_variability_and_read_time():
     rec = (("y", y), ("u", u), ("u_in", u_in), ("K", k))
     conn = ((y, ref("ctrl", "y", "input", "continuous")), (u, u_in))
     gs = SimpleNamespace(algorithm="gauss-seidel", order=("ctrl", "plant"), connections=conn,
-                         record=rec)
+                         record=rec, rows_per_sample=1)
     assert sample_offsets(gs) == {"y": 0, "u": 0, "u_in": 0, "K": 0}
     gs_plant_first = SimpleNamespace(**{**vars(gs), "order": ("plant", "ctrl")})
     assert sample_offsets(gs_plant_first) == {"y": 1, "u": -1, "u_in": -1, "K": 0}
     jac = SimpleNamespace(**{**vars(gs), "algorithm": "jacobi"})
     assert sample_offsets(jac) == {"y": 0, "u": -1, "u_in": -1, "K": 0}
+    # a sampled controller stepped at h = T/5: its last sample before an instant's row is 5 rows back
+    jac5 = SimpleNamespace(**{**vars(jac), "rows_per_sample": 5})
+    assert sample_offsets(jac5) == {"y": 0, "u": -5, "u_in": -5, "K": 0}
+    assert sample_offsets(SimpleNamespace(**{**vars(gs), "rows_per_sample": 5})) == \
+        {"y": 0, "u": 0, "u_in": 0, "K": 0}
