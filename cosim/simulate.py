@@ -47,6 +47,10 @@ class Scenario:
     x0 : tuple  initial plant state (None: 0.01 for every state, as in the paper)
     plant_model : str  a key of :data:`PLANTS`
     noise_std : float  [rad]  white measurement noise on y (0: none)
+    quantization : int  counts per revolution of an encoder on y, after the noise (0: none)
+    sensor_faults : tuple of cosim.faults.SensorFault
+        Applied after noise and quantization, in order (freeze, dropouts ...; their
+        connection is ignored).
     seed : int
     divergence : float  [rad]  |y| beyond which the run is declared diverged
     """
@@ -57,6 +61,8 @@ class Scenario:
     plant: dict = field(default_factory=dict)
     x0: tuple | None = None
     noise_std: float = 0.0
+    quantization: int = 0
+    sensor_faults: tuple = ()
     seed: int = 0
     divergence: float = 20.0
     plant_model: str = "flexible_joint"
@@ -110,6 +116,9 @@ def simulate(scenario: Scenario | str, config: ControllerConfig | str = "default
     n = n_comm + int(round(stop / T)) + 1
     m = ctrl.m
     rng = np.random.default_rng(scenario.seed)
+    q_step = 2.0 * math.pi / scenario.quantization if scenario.quantization else 0.0
+    from cosim.faults import FaultState
+    fault_states = [FaultState(f, T) for f in scenario.sensor_faults]
     events = sorted(scenario.events, key=lambda e: e[0])
     ev_idx = 0
     x = np.full(n_x, 0.01) if scenario.x0 is None else np.array(scenario.x0, dtype=float)
@@ -131,6 +140,10 @@ def simulate(scenario: Scenario | str, config: ControllerConfig | str = "default
             plant_now[0] = p
             ev_idx += 1
         y = x[0] + (scenario.noise_std * rng.standard_normal() if scenario.noise_std else 0.0)
+        if scenario.quantization:
+            y = q_step * math.floor(y / q_step + 0.5)
+        for fs in fault_states:
+            y = fs.apply(y, t)
         try:
             u = ctrl.step(state, y)
         except ControllerError as exc:

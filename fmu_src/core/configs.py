@@ -66,6 +66,8 @@ class ControllerConfig:
     change_restart_time: float = 1.0     # restart with filter-transient terms this long [s]
     change_P0: float = 1.0e3             # initial covariance of a restart (and transient terms)
     change_fallback: bool = True         # restart from the estimate at the start of tracking
+    extrapolate_rules: bool = False      # at the start of tracking, rules the commissioning did
+    #                                      not inform take their neighbours' consequents
     # observer (12)
     eta: float = 0.01
     L: tuple[float, ...] = (5.0, 10.0, 10.0, 5.0, 1.0)
@@ -114,6 +116,21 @@ class ControllerConfig:
     bias_amplitude: float = 0.8
     bias_period: float = 8.0
     excitation_taper: float = 0.5
+    # adaptive commissioning (excitation.AdaptiveExcitation): a gain probe, then an excitation
+    # scaled from the measured static gain; "fixed" uses the amplitudes above as they are
+    commissioning: str = "fixed"         # "fixed" | "adaptive"
+    y_max: float = 1.6                   # |y| bound of commissioning [rad] (beyond: an error)
+    probe_y: float = 0.3                 # output motion that ends the gain probe [rad]
+    probe_u0: float = 0.02               # first probe torque [N.m]
+    probe_doubling: float = 0.3          # the probe torque doubles every ... [s]
+    probe_u_max: float = 20.0            # largest probe torque [N.m]
+    probe_hold: float = 0.5              # torque held this long to measure the gain [s]
+    bias_angle: float = 1.0              # static deflection of the bias sine's peak [rad]
+    excitation_rms_ratio: float = 0.2    # multisine RMS per N.m of measured gain
+    guard: float = 0.8                   # |y| > guard y_max scales the excitation down ...
+    guard_factor: float = 0.6            # ... by this factor ...
+    guard_interval: float = 0.2          # ... at most once per ... [s]
+    guard_lookahead: float = 0.25        # the guard also tests y + lookahead y' [s]
 
     def __post_init__(self):
         m = self.structure.m
@@ -137,6 +154,8 @@ class ControllerConfig:
         self._check_change_detection()
         check(self.ref_source in ("internal", "external"), "ref_source", self.ref_source,
               "must be 'internal' or 'external'")
+        check(self.commissioning in ("fixed", "adaptive"), "commissioning", self.commissioning,
+              "must be 'fixed' or 'adaptive'")
         check(self.u_max > 0, "u_max", self.u_max, "output limit must be > 0 (inf: none)")
         check(isinstance(self.excitation_seed, int) and not isinstance(self.excitation_seed, bool)
               and self.excitation_seed >= 0, "excitation_seed", self.excitation_seed,

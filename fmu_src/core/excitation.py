@@ -18,9 +18,9 @@ import math
 
 import numpy as np
 
-from .errors import check
+from .errors import ControllerError, check
 
-__all__ = ["Excitation"]
+__all__ = ["Excitation", "AdaptiveExcitation"]
 
 
 class Excitation:
@@ -53,3 +53,182 @@ class Excitation:
         multisine = self.amplitude * float(np.sin(self.omega * tau + self.phase).sum())
         bias = self.bias_amplitude * math.sin(2.0 * math.pi * tau / self.bias_period)
         return w * multisine + bias
+
+
+# ---- adaptive commissioning -------------------------------------------------------------------
+# Layout of the commissioning state (ControllerState.comm), one float vector.
+(C_STAGE, C_K1, C_UHOLD, C_Y0, C_YSUM, C_NSUM, C_B, C_A, C_PHI0, C_WB, C_K2, C_SCALE,
+ C_KGUARD, C_YPEAK) = range(14)
+COMM_SIZE = 14
+STAGE_PROBE, STAGE_HOLD, STAGE_EXCITE, STAGE_SETTLE = 0, 1, 2, 3
+
+
+class AdaptiveExcitation:
+    """Commissioning whose excitation follows from what it measures (no plant knowledge).
+
+    An arm hanging under gravity with a gear (the flexible joint, any pendulum-like axis) holds a
+    constant torque ``u`` at ``gamma (sin y - sin y_0)``, where ``gamma`` (the gravity torque over
+    the gear ratio, N.m) is unknown and differs by an order of magnitude between arms. A fixed bias
+    that swings one arm over +-1 rad takes a lighter one over the top. So commissioning runs in
+    stages (``tau`` from the start of commissioning, ``y`` the measurement)::
+
+        probe   u = u_0 2^(tau / tau_d) (capped at probe_u_max) until |y - y_0| >= probe_y
+        hold    u held for probe_hold; gamma_hat = u / (sin(mean y) - sin y_0)
+        excite  u = s(tau) [w(tau) A sum_j sin(omega_j tau + phi_j) + B sin(phi_0 + omega_b (tau - tau_2))]
+                with A = rms_ratio |gamma_hat| sqrt(2/n), B = gamma_hat sin(bias_angle),
+                sin(phi_0) = u_hold / B (continuous at tau_2), omega_b chosen so that the bias
+                ends at zero at the end of the excitation (one full swing to -B and back)
+        settle  u = 0
+
+    ``s(tau)`` is a guard: each time ``|y|``, or its value ``lookahead`` seconds ahead at the
+    observer's estimate of its rate, exceeds ``guard`` y_max (at most every ``guard_interval``),
+    the excitation's scale is multiplied by ``guard_factor``. ``|y| > y_max``
+    stops commissioning with an error saying so (the arm is lighter or less damped than the
+    excitation can keep within the bound); so does an arm that the probe's largest torque hardly
+    moves.
+
+    The multisine frequencies, phases and taper are those of :class:`Excitation`. All times are in
+    seconds and converted with the sample period ``T``. The evolving part lives in the controller
+    state (``comm``, layout ``C_*``); this object holds only constants.
+    """
+
+    def __init__(self, T: float, n_excite: int, y_max: float, probe_y: float, probe_u0: float,
+                 probe_doubling: float, probe_u_max: float, probe_hold: float, bias_angle: float,
+                 rms_ratio: float, omega_min: float, omega_max: float, n: int, seed: int,
+                 taper: float, guard: float, guard_factor: float, guard_interval: float,
+                 lookahead: float):
+        check(math.isfinite(y_max) and y_max > 0, "y_max", y_max, "must be > 0 and finite")
+        check(math.isfinite(probe_y) and 0 < probe_y < y_max, "probe_y", probe_y,
+              f"must lie in (0, y_max={y_max})")
+        check(math.isfinite(probe_u0) and probe_u0 > 0, "probe_u0", probe_u0, "must be > 0")
+        check(math.isfinite(probe_u_max) and probe_u_max >= probe_u0, "probe_u_max", probe_u_max,
+              f"must be finite and >= probe_u0={probe_u0}")
+        check(math.isfinite(probe_doubling) and probe_doubling > 0, "probe_doubling",
+              probe_doubling, "must be > 0 (seconds per doubling of the probe torque)")
+        check(math.isfinite(probe_hold) and probe_hold >= T, "probe_hold", probe_hold,
+              f"must be >= the sample period T={T}")
+        check(math.isfinite(bias_angle) and 0 <= bias_angle < math.pi / 2, "bias_angle",
+              bias_angle, "must lie in [0, pi/2) rad")
+        check(math.isfinite(rms_ratio) and rms_ratio >= 0, "excitation_rms_ratio", rms_ratio,
+              "must be >= 0")
+        check(0 < omega_min <= omega_max and math.isfinite(omega_max), "excitation_omega",
+              (omega_min, omega_max), "needs 0 < omega_min <= omega_max")
+        check(isinstance(n, int) and n >= 1, "excitation_n", n, "must be an integer >= 1")
+        check(math.isfinite(taper) and taper >= 0, "excitation_taper", taper, "must be >= 0")
+        check(math.isfinite(guard) and 0 < guard <= 1, "guard", guard, "must lie in (0, 1]")
+        check(math.isfinite(guard_factor) and 0 < guard_factor <= 1, "guard_factor",
+              guard_factor, "must lie in (0, 1]")
+        check(math.isfinite(guard_interval) and guard_interval >= 0, "guard_interval",
+              guard_interval, "must be >= 0")
+        check(math.isfinite(lookahead) and lookahead >= 0, "guard_lookahead", lookahead,
+              "must be >= 0")
+        self.T, self.n_excite, self.y_max = T, n_excite, y_max
+        self.probe_y, self.probe_u0, self.probe_u_max = probe_y, probe_u0, probe_u_max
+        self.probe_rate = math.log(2.0) / probe_doubling
+        self.n_hold = max(1, int(round(probe_hold / T)))
+        self.sin_bias = math.sin(bias_angle)
+        self.rms_ratio = rms_ratio
+        self.omega = np.geomspace(omega_min, omega_max, n)
+        self.phase = np.random.default_rng(seed).uniform(0.0, 2.0 * math.pi, n)
+        self.unit = math.sqrt(2.0 / n)
+        self.taper = taper
+        self.guard_y = guard * y_max
+        self.guard_factor = guard_factor
+        self.n_guard = int(round(guard_interval / T))
+        self.n_min_excite = int(round(1.0 / T))          # at least 1 s of excitation
+        self.lookahead = lookahead
+
+    @staticmethod
+    def initial() -> np.ndarray:
+        c = np.zeros(COMM_SIZE)
+        c[C_SCALE] = 1.0
+        c[C_KGUARD] = -1e9
+        return c
+
+    def __call__(self, c: np.ndarray, k: int, y: float, ydot: float = 0.0) -> float:
+        """The excitation of sample ``k`` for the measurement ``y`` (and the observer's estimate
+        ``ydot`` of its rate, for the guard); advances ``c`` in place. Whether it raises depends on
+        ``c``, ``k`` and ``y`` only.
+
+        Raises
+        ------
+        ControllerError
+            ``|y|`` beyond ``y_max``, or an arm that the probe cannot move or cannot finish with.
+        """
+        T = self.T
+        if not abs(y) <= self.y_max:
+            raise ControllerError(
+                f"commissioning stopped at t={k * T:.2f} s after its start: |y|={abs(y):.3g} rad "
+                f"left the bound y_max={self.y_max:g} rad (stage {_STAGES[int(c[C_STAGE])]}, "
+                f"gain estimate {c[C_B] / self.sin_bias if self.sin_bias else math.nan:.3g} "
+                "N.m): this arm responds more strongly or is less damped than the excitation can "
+                "keep within the bound; lower bias_angle or excitation_rms_ratio, or raise y_max")
+        c[C_YPEAK] = max(c[C_YPEAK], abs(y))
+        if k == 0:
+            c[C_Y0] = y
+        stage = int(c[C_STAGE])
+        if k >= self.n_excite:
+            if stage < STAGE_EXCITE:
+                raise ControllerError(
+                    f"commissioning: the excitation time ({self.n_excite * T:g} s) ended during "
+                    f"the gain probe (stage {_STAGES[stage]}); lengthen commissioning_time")
+            c[C_STAGE] = STAGE_SETTLE
+            return 0.0
+        if stage == STAGE_PROBE:
+            u = min(self.probe_u0 * math.exp(self.probe_rate * k * T), self.probe_u_max)
+            moved = abs(y - c[C_Y0]) >= self.probe_y
+            if moved or u >= self.probe_u_max:
+                c[C_STAGE], c[C_K1], c[C_UHOLD] = STAGE_HOLD, k, u
+                c[C_YSUM] = c[C_NSUM] = 0.0
+            return u
+        if stage == STAGE_HOLD:
+            c[C_YSUM] += y
+            c[C_NSUM] += 1.0
+            u = c[C_UHOLD]
+            if k - c[C_K1] >= self.n_hold:
+                self._design(c, k)
+            return u
+        # excitation
+        tau = (k - c[C_K2]) * T
+        dur = (self.n_excite - c[C_K2]) * T
+        y_ahead = y + self.lookahead * ydot if math.isfinite(ydot) else y
+        if max(abs(y), abs(y_ahead)) > self.guard_y and k - c[C_KGUARD] >= self.n_guard:
+            c[C_SCALE] *= self.guard_factor
+            c[C_KGUARD] = k
+        w = 1.0
+        if self.taper > 0.0:
+            edge = min(tau, dur - tau)
+            tp = min(self.taper, dur / 2.0)
+            if edge < tp:
+                w = 0.5 - 0.5 * math.cos(math.pi * max(edge, 0.0) / tp)
+        multisine = c[C_A] * float(np.sin(self.omega * (k * T) + self.phase).sum())
+        bias = c[C_B] * math.sin(c[C_PHI0] + c[C_WB] * tau)
+        return c[C_SCALE] * (w * multisine + bias)
+
+    def _design(self, c: np.ndarray, k: int) -> None:
+        """End of the hold: the gain estimate, then the excitation's amplitudes."""
+        T = self.T
+        y_mean = c[C_YSUM] / c[C_NSUM]
+        moved = y_mean - c[C_Y0]
+        if abs(moved) < 0.25 * self.probe_y:
+            raise ControllerError(
+                f"commissioning: under the probe's largest torque {c[C_UHOLD]:.3g} N.m the "
+                f"output moved {moved:.3g} rad only (probe_y={self.probe_y:g} rad): the arm is "
+                "heavier or stiffer than commissioning can move; raise probe_u_max")
+        gain = c[C_UHOLD] / (math.sin(y_mean) - math.sin(c[C_Y0]))
+        B = gain * self.sin_bias
+        c[C_B] = B
+        c[C_A] = self.rms_ratio * abs(gain) * self.unit
+        c[C_PHI0] = math.asin(min(1.0, max(-1.0, c[C_UHOLD] / B))) if B else 0.0
+        c[C_K2] = k + 1
+        left = self.n_excite - (k + 1)
+        if left < self.n_min_excite:
+            raise ControllerError(
+                f"commissioning: the gain probe took {(k + 1) * T:.2f} s, leaving "
+                f"{max(left, 0) * T:.2f} s of excitation (at least 1 s is needed); lengthen "
+                "commissioning_time or speed up the probe (probe_doubling)")
+        c[C_WB] = (2.0 * math.pi - c[C_PHI0]) / (left * T)
+        c[C_STAGE] = STAGE_EXCITE
+
+
+_STAGES = ("probe", "hold", "excite", "settle")

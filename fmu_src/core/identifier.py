@@ -88,6 +88,28 @@ class EquationModel:
                 out.append(off + np.arange(net.n_rules) * nc + (nc - 1))
         return np.concatenate(out) if out else np.zeros(0, dtype=int)
 
+    def extrapolate_rules(self, theta: np.ndarray, P: np.ndarray, P0: float) -> None:
+        """Fill in what the data did not inform, from the neighbouring rules (in place).
+
+        For an f network with one premise input (rules along a line), each consequent's remaining
+        prior share ``rho = P_ii / P0`` (1: nothing learned, 0: fully determined by the data) says
+        how much of it the identification left at the prior. Going outward from the best-informed
+        rule, each rule's consequents are pulled towards those of its inner neighbour by ``rho``:
+        a rule over a region the commissioning did not reach gets its neighbour's local linear
+        model (constant extrapolation) instead of the prior's zeros. Other structures: unchanged.
+        """
+        net = self.f_net
+        if net is None or len(net.spec.premises) != 1 or net.n_rules < 2:
+            return
+        R, nc = net.n_rules, net.spec.n_consequent
+        order = np.argsort(net.spec.premises[0].centers, kind="stable")
+        rho = np.clip(np.diag(P)[:self.nf] / P0, 0.0, 1.0).reshape(R, nc)
+        th = theta[:self.nf].reshape(R, nc)
+        best = int(np.argmin(rho.mean(axis=1)[order]))
+        for pos in list(range(best + 1, R)) + list(range(best - 1, -1, -1)):
+            r, nb = order[pos], order[pos - 1 if pos > best else pos + 1]
+            th[r] += rho[r] * (th[nb] - th[r])
+
     def f_value(self, x: np.ndarray, theta: np.ndarray) -> float:
         if self.f_net is None:
             return self.f.value

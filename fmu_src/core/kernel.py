@@ -15,6 +15,7 @@ scenarios).
 from __future__ import annotations
 
 import ctypes
+import math
 from pathlib import Path
 
 import numpy as np
@@ -217,7 +218,11 @@ class FastStep:
         N = m + 1
         svf_y, svf_u = (ctrl.svf_y, ctrl.svf_u) if ctrl.C is not None else (None, None)
         z = np.zeros
-        exc = np.array([ctrl.excitation(k * cfg.T) for k in range(ctrl.n_excite)], float)
+        # adaptive commissioning: the excitation depends on y; step() sets it (self.adaptive)
+        self.adaptive = ctrl.adaptive
+        self.u_max, self.n_comm = cfg.u_max, ctrl.n_comm
+        exc = (np.zeros(ctrl.n_excite) if ctrl.adaptive is not None else
+               np.array([ctrl.excitation(k * cfg.T) for k in range(ctrl.n_excite)], float))
         arrays = dict(
             Phi_y=svf_y.Phi if svf_y else z((N, N)), G0_y=svf_y.G0 if svf_y else z(N),
             G1_y=svf_y.G1 if svf_y else z(N), Phi_u=svf_u.Phi if svf_u else z((N, N)),
@@ -293,12 +298,19 @@ class FastStep:
             self._table = np.array([a.ctypes.data for a in arrs], dtype=np.uintp)
             self._t_addr = self._table.ctypes.data
             self._pd = arrs[2].shape[0]
+        adaptive = self.adaptive is not None and state.phase == 0 and 0 < state.k < self.n_comm
+        if adaptive:                           # its errors first (they depend on comm, k, y only)
+            self.adaptive(state.comm.copy(), state.k, y)
         sc = self.sc
         sc[0], sc[1], sc[2], sc[3] = state.k, state.y_prev, state.u, state.id_level
         sc[4], sc[5], sc[6], sc[7] = state.id_quiet, state.k_change, state.phase, self._pd
         if self._fn(self._c, self._t_addr, self._sc, y, r):
             return None
         u = float(sc[2])
+        if adaptive:                           # the excitation, from the observer's new estimate
+            u = self.adaptive(state.comm, state.k, y, float(state.xe[1]))
+            if math.isfinite(self.u_max):
+                u = min(max(u, -self.u_max), self.u_max)
         state.id_level, state.id_quiet = float(sc[3]), int(sc[4])
         state.u, state.y_prev, state.y_raw = u, y, y
         state.missing = state.frozen = 0

@@ -28,7 +28,7 @@ import numpy as np
 from .backstepping import Backstepping, BacksteppingGains
 from .configs import ControllerConfig
 from .errors import ConfigError, ControllerError, check
-from .excitation import Excitation
+from .excitation import AdaptiveExcitation, Excitation
 from .identifier import (ChangeDetector, EquationModel, chain_map, equation_models,
                          filter_transient_basis)
 from .kernel import FastStep, KernelModel
@@ -76,6 +76,9 @@ class ControllerState:
     sensor_ok : float       1 when the last sample was a plausible measurement, else 0
     id_quiet : int          samples left without identification after a sensor fault
     y_raw : float           the last measurement as received (a stuck sensor repeats it)
+    comm : ndarray          adaptive commissioning state (excitation.AdaptiveExcitation, C_*)
+    hist : ndarray (h, n+1) ring of [x_hat before the sample, u held into it] of the last h
+                            repeated samples (a stuck sensor is undone back to its first one)
     """
 
     k: int
@@ -104,6 +107,8 @@ class ControllerState:
     sensor_ok: float = 1.0
     id_quiet: int = 0
     y_raw: float = math.nan
+    comm: np.ndarray = field(default_factory=AdaptiveExcitation.initial)
+    hist: np.ndarray = field(default_factory=lambda: np.zeros((1, 1)))
 
     def copy(self) -> "ControllerState":
         return ControllerState(
@@ -114,7 +119,8 @@ class ControllerState:
             theta_ref=[t.copy() for t in self.theta_ref], id_level=self.id_level,
             k_change=self.k_change, nu=self.nu.copy(), nu_scale=self.nu_scale,
             missing=self.missing, frozen=self.frozen, freeze_yd=self.freeze_yd,
-            sensor_ok=self.sensor_ok, id_quiet=self.id_quiet, y_raw=self.y_raw)
+            sensor_ok=self.sensor_ok, id_quiet=self.id_quiet, y_raw=self.y_raw,
+            comm=self.comm.copy(), hist=self.hist.copy())
 
     def to_bytes(self) -> bytes:
         """Serialise (numpy ``.npz``, no pickle)."""
@@ -124,7 +130,7 @@ class ControllerState:
                   "nu_scale": np.array(self.nu_scale),
                   "faults": np.array([self.missing, self.frozen, self.freeze_yd, self.sensor_ok,
                                       self.id_quiet, self.y_raw], dtype=float)}
-        for name in ("xe", "wy", "wu", "wr", "K", "mem", "cf", "diag", "xi", "nu"):
+        for name in ("xe", "wy", "wu", "wr", "K", "mem", "cf", "diag", "xi", "nu", "comm", "hist"):
             arrays[name] = getattr(self, name)
         for i, (t, p, r) in enumerate(zip(self.theta, self.P, self.theta_ref)):
             arrays[f"theta{i}"], arrays[f"P{i}"], arrays[f"theta_ref{i}"] = t, p, r
@@ -147,7 +153,8 @@ class ControllerState:
                        nu=z["nu"].copy(), nu_scale=float(z["nu_scale"]),
                        missing=int(z["faults"][0]), frozen=int(z["faults"][1]),
                        freeze_yd=float(z["faults"][2]), sensor_ok=float(z["faults"][3]),
-                       id_quiet=int(z["faults"][4]), y_raw=float(z["faults"][5]))
+                       id_quiet=int(z["faults"][4]), y_raw=float(z["faults"][5]),
+                       comm=z["comm"].copy(), hist=z["hist"].copy())
         except (ValueError, KeyError, OSError) as exc:
             raise ValueError(f"not a serialised controller state: {exc}") from None
 
@@ -211,6 +218,14 @@ class Controller:
                                      cfg.excitation_omega_min, cfg.excitation_omega_max,
                                      cfg.excitation_n, cfg.excitation_seed, cfg.bias_amplitude,
                                      cfg.bias_period, cfg.excitation_taper)
+        self.adaptive = None
+        if cfg.commissioning == "adaptive" and self.n_comm > 0:
+            self.adaptive = AdaptiveExcitation(
+                cfg.T, self.n_excite, cfg.y_max, cfg.probe_y, cfg.probe_u0, cfg.probe_doubling,
+                cfg.probe_u_max, cfg.probe_hold, cfg.bias_angle, cfg.excitation_rms_ratio,
+                cfg.excitation_omega_min, cfg.excitation_omega_max, cfg.excitation_n,
+                cfg.excitation_seed, cfg.excitation_taper, cfg.guard, cfg.guard_factor,
+                cfg.guard_interval, cfg.guard_lookahead)
         self.active = []
         for mdl in self.models:
             if cfg.track_adapt == "constants":
@@ -229,6 +244,8 @@ class Controller:
                 self.kernel = KernelModel(lib, s, self.models[0], self.observer.gain,
                                           self.observer.jac_inv)
         self._change_detection_setup()
+        # repeated samples remembered (to undo a stuck sensor's samples before it was flagged)
+        self.n_hist = int(math.ceil(cfg.stuck_time / cfg.T - 1e-9)) + 2
         self.fast = FastStep(self, self.kernel) if FastStep.applies(self) else None
         self._all_outputs = None               # (names, reader) of outputs(), made on first use
         # diag layout: y_d | z (m) | x_d (m) | f_hat (m) | g_hat (m)
@@ -252,7 +269,7 @@ class Controller:
             y_prev=0.0, u=0.0, phase=PHASE_TRACKING if tracking_from_start else PHASE_COMMISSIONING,
             diag=np.zeros(self._diag_len), xi=np.zeros(m),
             theta_ref=[mdl.theta0.copy() for mdl in self.models], id_level=math.nan, k_change=-1,
-            nu=np.zeros(n_svf), nu_scale=1.0)
+            nu=np.zeros(n_svf), nu_scale=1.0, hist=np.zeros((self.n_hist, self.observer.n + 1)))
 
     def time(self, state: ControllerState) -> float:
         """Time of the next sample (tracking time; negative while commissioning)."""
@@ -322,7 +339,21 @@ class Controller:
                     f"measurement y missing (NaN) for {state.missing + 1} consecutive samples at "
                     f"t={self.time(state):.4f} s (max_missing={self.config.max_missing})")
         fast = self.fast
-        if fast is not None and y == y and y != state.y_raw and state.k > 0:
+        if fast is not None and y == y and state.k > 0 and state.missing == 0:
+            # A repeated value (an encoder at rest) is an ordinary sample unless it makes the
+            # sensor stuck (_freeze_check): the kernel takes it, the repeat count is kept here.
+            frozen, freeze_yd = 0, state.freeze_yd
+            if y == state.y_raw:
+                if state.sensor_ok != 1.0:
+                    frozen = -1
+                else:
+                    yd_prev = float(state.diag[0])
+                    if state.frozen == 0:
+                        freeze_yd = yd_prev
+                    frozen = state.frozen + 1
+                    if (frozen * self.config.T >= self.config.stuck_time
+                            and abs(yd_prev - freeze_yd) > self.config.stuck_motion):
+                        frozen = -1              # stuck: bridged on the numpy path
             t_idx = state.k - self.n_comm
             r = 0.0
             if t_idx > 0:
@@ -330,9 +361,15 @@ class Controller:
                     r = math.nan if y_ref is None else float(y_ref)
                 else:
                     r = self.reference.square(t_idx)
-            if r == r:                           # an invalid reference: the numpy path says why
+            if r == r and frozen >= 0:           # an invalid reference: the numpy path says why
+                row = (state.xe.copy(), state.u) if frozen else None
                 u = fast.step(state, y, r)
                 if u is not None:
+                    if frozen:
+                        state.frozen, state.freeze_yd = frozen, freeze_yd
+                        hrow = state.hist[(frozen - 1) % self.n_hist]
+                        hrow[:-1] = row[0]
+                        hrow[-1] = row[1]
                     return u
         with np.errstate(all="ignore"):         # non-finite results are detected and reported
             return self._step(state, y, y_ref)
@@ -346,6 +383,8 @@ class Controller:
             self._freeze_check(work, y)
             if work.sensor_ok == 0.0 and work.frozen > 0:
                 missing = True                # a stuck sensor's samples are not measurements
+                if work.missing == 0:
+                    self._undo_frozen(work, F, grad_F1)
                 if work.missing >= cfg.max_missing:
                     raise ControllerError(
                         f"measurement y stuck at {y!r} and bridged for {work.missing} samples at "
@@ -365,13 +404,21 @@ class Controller:
                     self.svf_y.advance(work.wy, work.y_prev, y)
                     self.svf_u.advance(work.wu, u_prev, u_prev)
             else:
+                reacquired = work.missing > 0
                 work.missing = 0
                 if self.C is not None:
                     self.svf_y.advance(work.wy, work.y_prev, y)
                     self.svf_u.advance(work.wu, u_prev, u_prev)
                     if self._identifying(work) and work.id_quiet == 0:
                         self._rls_filter(work, y)
-                self._advance_observer(work, y, u_prev, F, grad_F1)
+                if reacquired:
+                    # After a bridge the model's estimate of y is off by what it could not
+                    # predict: shift it onto the measurement instead of feeding the jump to the
+                    # high-gain injection (whose peaking would reach u through 1/eta^4).
+                    self._advance_observer(work, work.y_prev, u_prev, F, grad_F1, open_loop=True)
+                    work.xe[0] = y
+                else:
+                    self._advance_observer(work, y, u_prev, F, grad_F1)
             if work.id_quiet > 0 and not missing:
                 work.id_quiet -= 1
             if work.phase == PHASE_TRACKING:
@@ -384,7 +431,10 @@ class Controller:
             self._start_tracking(work)
         x = work.xe[:m]
         if t_idx < 0:
-            u = self.excitation(work.k * T) if work.k < self.n_excite else 0.0
+            if self.adaptive is not None:
+                u = self.adaptive(work.comm, work.k, y, float(work.xe[1]))
+            else:
+                u = self.excitation(work.k * T) if work.k < self.n_excite else 0.0
             out = None
             self._sensor_check(work, y, 0.0, missing)
         else:
@@ -460,9 +510,25 @@ class Controller:
         if s.frozen == 0:
             s.freeze_yd = yd
         s.frozen += 1
+        row = s.hist[(s.frozen - 1) % self.n_hist]
+        row[:-1] = s.xe
+        row[-1] = s.u
         if (s.frozen * self.config.T >= self.config.stuck_time
                 and abs(yd - s.freeze_yd) > self.config.stuck_motion):
             s.sensor_ok = 0.0
+
+    def _undo_frozen(self, s: ControllerState, F, grad_F1) -> None:
+        """The sensor was just flagged stuck: the observer took its repeated samples as
+        measurements (a link that stopped dead). Go back to the observer state before the first
+        of them (as far as the ring reaches) and bridge those samples on the model with the
+        controls that were held, as if they had been missing."""
+        f, h = s.frozen, self.n_hist
+        j0 = max(1, f - h + 1)
+        s.xe[:] = s.hist[(j0 - 1) % h][:-1]
+        for j in range(j0, f):
+            u_j = float(s.hist[(j - 1) % h][-1])
+            self._advance_observer(s, s.y_prev, u_j, F, grad_F1, open_loop=True)
+        s.missing = f - j0
 
     def _sensor_check(self, s: ControllerState, y: float, yd: float, missing: bool) -> None:
         """``sensor_ok`` after the sample: 0 for a missing or stuck measurement."""
@@ -491,6 +557,9 @@ class Controller:
             F_prior, _ = self._model(self.theta_prior)
             F_id, _ = self._model(s.theta)
             s.xe[m] -= (F_id(x, u)[m - 1] - F_prior(x, u)[m - 1]) / self.sigma_gain
+        if cfg.extrapolate_rules and cfg.identify and s.P[0].shape[0] == self.models[0].n_params:
+            for mdl, t, P in zip(self.models, s.theta, s.P):
+                mdl.extrapolate_rules(t, P, cfg.P0)
         s.phase = PHASE_TRACKING
         s.xi = s.xe[:m].copy()
         s.theta_ref = [t.copy() for t in s.theta]
