@@ -121,16 +121,21 @@ class ControllerConfig:
     commissioning: str = "fixed"         # "fixed" | "adaptive"
     y_max: float = 1.6                   # |y| bound of commissioning [rad] (beyond: an error)
     probe_y: float = 0.3                 # output motion that ends the gain probe [rad]
-    probe_u0: float = 0.02               # first probe torque [N.m]
-    probe_doubling: float = 0.3          # the probe torque doubles every ... [s]
+    probe_u0: float = 0.05               # first probe torque [N.m]
+    probe_doubling: float = 0.25         # the probe torque doubles every ... [s]
     probe_u_max: float = 20.0            # largest probe torque [N.m]
-    probe_hold: float = 0.5              # torque held this long to measure the gain [s]
+    probe_hold: float = 0.4              # torque held this long to measure the gain [s]
     bias_angle: float = 1.0              # static deflection of the bias sine's peak [rad]
     excitation_rms_ratio: float = 0.2    # multisine RMS per N.m of measured gain
     guard: float = 0.8                   # |y| > guard y_max scales the excitation down ...
     guard_factor: float = 0.6            # ... by this factor ...
     guard_interval: float = 0.2          # ... at most once per ... [s]
     guard_lookahead: float = 0.25        # the guard also tests y + lookahead y' [s]
+    guard_recover: float = 0.0           # below the guard the scale recovers, time constant [s]
+    # noise (noise.py): the RMS change of u per sample that measurement noise may cause; at the
+    # start of tracking the first smoothing level (observer bandwidth, output filter) whose
+    # prediction stays within it is taken (inf: none; needs adaptive commissioning)
+    du_noise: float = math.inf
 
     def __post_init__(self):
         m = self.structure.m
@@ -156,6 +161,7 @@ class ControllerConfig:
               "must be 'internal' or 'external'")
         check(self.commissioning in ("fixed", "adaptive"), "commissioning", self.commissioning,
               "must be 'fixed' or 'adaptive'")
+        check(self.du_noise > 0, "du_noise", self.du_noise, "must be > 0 [N.m] (inf: off)")
         check(self.u_max > 0, "u_max", self.u_max, "output limit must be > 0 (inf: none)")
         check(isinstance(self.excitation_seed, int) and not isinstance(self.excitation_seed, bool)
               and self.excitation_seed >= 0, "excitation_seed", self.excitation_seed,

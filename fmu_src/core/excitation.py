@@ -58,8 +58,10 @@ class Excitation:
 # ---- adaptive commissioning -------------------------------------------------------------------
 # Layout of the commissioning state (ControllerState.comm), one float vector.
 (C_STAGE, C_K1, C_UHOLD, C_Y0, C_YSUM, C_NSUM, C_B, C_A, C_PHI0, C_WB, C_K2, C_SCALE,
- C_KGUARD, C_YPEAK) = range(14)
-COMM_SIZE = 14
+ C_KGUARD, C_YPEAK, C_BSCALE, C_KBGUARD, C_HPEAK, C_ERROR, C_ERRVAL,
+ C_Y1, C_Y2, C_Y3, C_D3SUM, C_D3N, C_QMIN) = range(25)
+COMM_SIZE = 25
+ERR_NONE, ERR_NOT_MOVED, ERR_TOO_SHORT = 0, 1, 2
 STAGE_PROBE, STAGE_HOLD, STAGE_EXCITE, STAGE_SETTLE = 0, 1, 2, 3
 
 
@@ -73,7 +75,9 @@ class AdaptiveExcitation:
     stages (``tau`` from the start of commissioning, ``y`` the measurement)::
 
         probe   u = u_0 2^(tau / tau_d) (capped at probe_u_max) until |y - y_0| >= probe_y
-        hold    u held for probe_hold; gamma_hat = u / (sin(mean y) - sin y_0)
+                (or the same ``lookahead`` seconds ahead at the observer's rate estimate)
+        hold    u held for probe_hold, and on until y no longer moves outward (at most 4x);
+                gamma_hat = u / (sin(y_h) - sin y_0), y_h the mean of the hold's mean and peak
         excite  u = s(tau) [w(tau) A sum_j sin(omega_j tau + phi_j) + B sin(phi_0 + omega_b (tau - tau_2))]
                 with A = rms_ratio |gamma_hat| sqrt(2/n), B = gamma_hat sin(bias_angle),
                 sin(phi_0) = u_hold / B (continuous at tau_2), omega_b chosen so that the bias
@@ -82,7 +86,8 @@ class AdaptiveExcitation:
 
     ``s(tau)`` is a guard: each time ``|y|``, or its value ``lookahead`` seconds ahead at the
     observer's estimate of its rate, exceeds ``guard`` y_max (at most every ``guard_interval``),
-    the excitation's scale is multiplied by ``guard_factor``. ``|y| > y_max``
+    the excitation's scale is multiplied by ``guard_factor``; below it the scale recovers
+    towards 1 with the time constant ``recover`` (0: never). ``|y| > y_max``
     stops commissioning with an error saying so (the arm is lighter or less damped than the
     excitation can keep within the bound); so does an arm that the probe's largest torque hardly
     moves.
@@ -96,7 +101,7 @@ class AdaptiveExcitation:
                  probe_doubling: float, probe_u_max: float, probe_hold: float, bias_angle: float,
                  rms_ratio: float, omega_min: float, omega_max: float, n: int, seed: int,
                  taper: float, guard: float, guard_factor: float, guard_interval: float,
-                 lookahead: float):
+                 lookahead: float, recover: float):
         check(math.isfinite(y_max) and y_max > 0, "y_max", y_max, "must be > 0 and finite")
         check(math.isfinite(probe_y) and 0 < probe_y < y_max, "probe_y", probe_y,
               f"must lie in (0, y_max={y_max})")
@@ -122,6 +127,8 @@ class AdaptiveExcitation:
               guard_interval, "must be >= 0")
         check(math.isfinite(lookahead) and lookahead >= 0, "guard_lookahead", lookahead,
               "must be >= 0")
+        check(math.isfinite(recover) and recover >= 0, "guard_recover", recover,
+              "must be >= 0 (0: the scale never recovers)")
         self.T, self.n_excite, self.y_max = T, n_excite, y_max
         self.probe_y, self.probe_u0, self.probe_u_max = probe_y, probe_u0, probe_u_max
         self.probe_rate = math.log(2.0) / probe_doubling
@@ -137,12 +144,15 @@ class AdaptiveExcitation:
         self.n_guard = int(round(guard_interval / T))
         self.n_min_excite = int(round(1.0 / T))          # at least 1 s of excitation
         self.lookahead = lookahead
+        self.settle_rate = 0.1                           # [rad/s] the hold ends below it
+        self.recover = math.exp(T / recover) if recover > 0 else 1.0
 
     @staticmethod
     def initial() -> np.ndarray:
         c = np.zeros(COMM_SIZE)
-        c[C_SCALE] = 1.0
-        c[C_KGUARD] = -1e9
+        c[C_SCALE] = c[C_BSCALE] = 1.0
+        c[C_KGUARD] = c[C_KBGUARD] = -1e9
+        c[C_QMIN] = math.inf
         return c
 
     def __call__(self, c: np.ndarray, k: int, y: float, ydot: float = 0.0) -> float:
@@ -156,6 +166,16 @@ class AdaptiveExcitation:
             ``|y|`` beyond ``y_max``, or an arm that the probe cannot move or cannot finish with.
         """
         T = self.T
+        if c[C_ERROR] == ERR_NOT_MOVED:
+            raise ControllerError(
+                f"commissioning: under the probe's largest torque {c[C_UHOLD]:.3g} N.m the "
+                f"output moved {c[C_ERRVAL]:.3g} rad only (probe_y={self.probe_y:g} rad): the "
+                "arm is heavier or stiffer than commissioning can move; raise probe_u_max")
+        if c[C_ERROR] == ERR_TOO_SHORT:
+            raise ControllerError(
+                f"commissioning: the gain probe took {c[C_K2] * T:.2f} s, leaving "
+                f"{c[C_ERRVAL]:.2f} s of excitation (at least 1 s is needed); lengthen "
+                "commissioning_time or speed up the probe (probe_doubling)")
         if not abs(y) <= self.y_max:
             raise ControllerError(
                 f"commissioning stopped at t={k * T:.2f} s after its start: |y|={abs(y):.3g} rad "
@@ -167,6 +187,7 @@ class AdaptiveExcitation:
         if k == 0:
             c[C_Y0] = y
         stage = int(c[C_STAGE])
+        self._noise(c, k, y, stage)
         if k >= self.n_excite:
             if stage < STAGE_EXCITE:
                 raise ControllerError(
@@ -176,25 +197,37 @@ class AdaptiveExcitation:
             return 0.0
         if stage == STAGE_PROBE:
             u = min(self.probe_u0 * math.exp(self.probe_rate * k * T), self.probe_u_max)
-            moved = abs(y - c[C_Y0]) >= self.probe_y
+            ahead = self.lookahead * ydot if math.isfinite(ydot) else 0.0
+            moved = max(abs(y - c[C_Y0]), abs(y + ahead - c[C_Y0])) >= self.probe_y
             if moved or u >= self.probe_u_max:
                 c[C_STAGE], c[C_K1], c[C_UHOLD] = STAGE_HOLD, k, u
                 c[C_YSUM] = c[C_NSUM] = 0.0
             return u
+        dev = y - c[C_Y0]
+        if stage <= STAGE_HOLD and abs(dev) > abs(c[C_HPEAK]):
+            c[C_HPEAK] = dev
         if stage == STAGE_HOLD:
             c[C_YSUM] += y
             c[C_NSUM] += 1.0
             u = c[C_UHOLD]
-            if k - c[C_K1] >= self.n_hold:
+            held = k - c[C_K1]
+            outward = ydot * math.copysign(1.0, dev) if math.isfinite(ydot) else 0.0
+            if held >= self.n_hold and (outward <= self.settle_rate or held >= 4 * self.n_hold):
                 self._design(c, k)
             return u
         # excitation
         tau = (k - c[C_K2]) * T
         dur = (self.n_excite - c[C_K2]) * T
         y_ahead = y + self.lookahead * ydot if math.isfinite(ydot) else y
-        if max(abs(y), abs(y_ahead)) > self.guard_y and k - c[C_KGUARD] >= self.n_guard:
-            c[C_SCALE] *= self.guard_factor
-            c[C_KGUARD] = k
+        if max(abs(y), abs(y_ahead)) > self.guard_y:
+            if k - c[C_KGUARD] >= self.n_guard:
+                c[C_SCALE] *= self.guard_factor
+                c[C_KGUARD] = k
+        elif self.recover > 1.0:
+            c[C_SCALE] = min(1.0, c[C_SCALE] * self.recover)
+        if abs(y) > self.guard_y and k - c[C_KBGUARD] >= self.n_guard:
+            c[C_BSCALE] *= self.guard_factor          # the bias itself is too strong
+            c[C_KBGUARD] = k
         w = 1.0
         if self.taper > 0.0:
             edge = min(tau, dur - tau)
@@ -203,19 +236,40 @@ class AdaptiveExcitation:
                 w = 0.5 - 0.5 * math.cos(math.pi * max(edge, 0.0) / tp)
         multisine = c[C_A] * float(np.sin(self.omega * (k * T) + self.phase).sum())
         bias = c[C_B] * math.sin(c[C_PHI0] + c[C_WB] * tau)
-        return c[C_SCALE] * (w * multisine + bias)
+        return c[C_SCALE] * w * multisine + c[C_BSCALE] * bias
+
+    @staticmethod
+    def _noise(c: np.ndarray, k: int, y: float, stage: int) -> None:
+        """Measurement-noise statistics: the third difference of y while the probe barely moves
+        the arm (white noise of std s gives E d3^2 = 20 s^2; the motion adds T^3 y'''), and the
+        smallest non-zero change of y over the commissioning (an encoder's count)."""
+        if k >= 1:
+            dy = abs(y - c[C_Y1])
+            if dy > 0.0:
+                c[C_QMIN] = min(c[C_QMIN], dy)
+        if k >= 3 and stage == STAGE_PROBE:
+            d3 = y - 3.0 * c[C_Y1] + 3.0 * c[C_Y2] - c[C_Y3]
+            c[C_D3SUM] += d3 * d3
+            c[C_D3N] += 1.0
+        c[C_Y3], c[C_Y2], c[C_Y1] = c[C_Y2], c[C_Y1], y
+
+    @staticmethod
+    def noise_std(c: np.ndarray) -> float:
+        """Estimated std of the measurement noise [rad] (white part and quantisation); 0 when
+        nothing was measured."""
+        white = math.sqrt(c[C_D3SUM] / (20.0 * c[C_D3N])) if c[C_D3N] > 0 else 0.0
+        q = c[C_QMIN] if math.isfinite(c[C_QMIN]) else 0.0
+        return max(white, q / math.sqrt(12.0))      # the third difference sees a count too
 
     def _design(self, c: np.ndarray, k: int) -> None:
         """End of the hold: the gain estimate, then the excitation's amplitudes."""
         T = self.T
-        y_mean = c[C_YSUM] / c[C_NSUM]
-        moved = y_mean - c[C_Y0]
+        y0 = c[C_Y0]
+        moved = 0.5 * (c[C_YSUM] / c[C_NSUM] - y0 + c[C_HPEAK])   # mean and peak of the hold
         if abs(moved) < 0.25 * self.probe_y:
-            raise ControllerError(
-                f"commissioning: under the probe's largest torque {c[C_UHOLD]:.3g} N.m the "
-                f"output moved {moved:.3g} rad only (probe_y={self.probe_y:g} rad): the arm is "
-                "heavier or stiffer than commissioning can move; raise probe_u_max")
-        gain = c[C_UHOLD] / (math.sin(y_mean) - math.sin(c[C_Y0]))
+            c[C_ERROR], c[C_ERRVAL] = ERR_NOT_MOVED, moved     # raised at the next sample
+            return
+        gain = c[C_UHOLD] / (math.sin(y0 + moved) - math.sin(y0))
         B = gain * self.sin_bias
         c[C_B] = B
         c[C_A] = self.rms_ratio * abs(gain) * self.unit
@@ -223,10 +277,8 @@ class AdaptiveExcitation:
         c[C_K2] = k + 1
         left = self.n_excite - (k + 1)
         if left < self.n_min_excite:
-            raise ControllerError(
-                f"commissioning: the gain probe took {(k + 1) * T:.2f} s, leaving "
-                f"{max(left, 0) * T:.2f} s of excitation (at least 1 s is needed); lengthen "
-                "commissioning_time or speed up the probe (probe_doubling)")
+            c[C_ERROR], c[C_ERRVAL] = ERR_TOO_SHORT, max(left, 0) * T
+            return
         c[C_WB] = (2.0 * math.pi - c[C_PHI0]) / (left * T)
         c[C_STAGE] = STAGE_EXCITE
 

@@ -221,6 +221,8 @@ class FastStep:
         # adaptive commissioning: the excitation depends on y; step() sets it (self.adaptive)
         self.adaptive = ctrl.adaptive
         self.u_max, self.n_comm = cfg.u_max, ctrl.n_comm
+        lvl = next((j for j, k in enumerate(getattr(ctrl, "kernels", [km])) if k is km), 0)
+        self.a_filter = ctrl.levels[lvl][1] if hasattr(ctrl, "levels") else 0.0
         exc = (np.zeros(ctrl.n_excite) if ctrl.adaptive is not None else
                np.array([ctrl.excitation(k * cfg.T) for k in range(ctrl.n_excite)], float))
         arrays = dict(
@@ -307,6 +309,8 @@ class FastStep:
         if self._fn(self._c, self._t_addr, self._sc, y, r):
             return None
         u = float(sc[2])
+        if state.phase == 1 and self.a_filter > 0.0:
+            u = self.a_filter * state.u + (1.0 - self.a_filter) * u   # output filter (noise.py)
         if adaptive:                           # the excitation, from the observer's new estimate
             u = self.adaptive(state.comm, state.k, y, float(state.xe[1]))
             if math.isfinite(self.u_max):

@@ -32,6 +32,7 @@ from .excitation import AdaptiveExcitation, Excitation
 from .identifier import (ChangeDetector, EquationModel, chain_map, equation_models,
                          filter_transient_basis)
 from .kernel import FastStep, KernelModel
+from .noise import level_constants
 from .kernel import load as load_kernel
 from .observer import Observer
 from .reference import Reference
@@ -77,6 +78,8 @@ class ControllerState:
     id_quiet : int          samples left without identification after a sensor fault
     y_raw : float           the last measurement as received (a stuck sensor repeats it)
     comm : ndarray          adaptive commissioning state (excitation.AdaptiveExcitation, C_*)
+    level : int             smoothing level while tracking (noise.LEVELS: observer bandwidth,
+                            output filter), chosen from the noise measured while commissioning
     hist : ndarray (h, n+1) ring of [x_hat before the sample, u held into it] of the last h
                             repeated samples (a stuck sensor is undone back to its first one)
     """
@@ -109,6 +112,7 @@ class ControllerState:
     y_raw: float = math.nan
     comm: np.ndarray = field(default_factory=AdaptiveExcitation.initial)
     hist: np.ndarray = field(default_factory=lambda: np.zeros((1, 1)))
+    level: int = 0
 
     def copy(self) -> "ControllerState":
         return ControllerState(
@@ -120,7 +124,7 @@ class ControllerState:
             k_change=self.k_change, nu=self.nu.copy(), nu_scale=self.nu_scale,
             missing=self.missing, frozen=self.frozen, freeze_yd=self.freeze_yd,
             sensor_ok=self.sensor_ok, id_quiet=self.id_quiet, y_raw=self.y_raw,
-            comm=self.comm.copy(), hist=self.hist.copy())
+            comm=self.comm.copy(), hist=self.hist.copy(), level=self.level)
 
     def to_bytes(self) -> bytes:
         """Serialise (numpy ``.npz``, no pickle)."""
@@ -129,7 +133,8 @@ class ControllerState:
                   "id_level": np.array(self.id_level), "k_change": np.array(self.k_change),
                   "nu_scale": np.array(self.nu_scale),
                   "faults": np.array([self.missing, self.frozen, self.freeze_yd, self.sensor_ok,
-                                      self.id_quiet, self.y_raw], dtype=float)}
+                                      self.id_quiet, self.y_raw], dtype=float),
+                  "level": np.array(self.level)}
         for name in ("xe", "wy", "wu", "wr", "K", "mem", "cf", "diag", "xi", "nu", "comm", "hist"):
             arrays[name] = getattr(self, name)
         for i, (t, p, r) in enumerate(zip(self.theta, self.P, self.theta_ref)):
@@ -154,7 +159,7 @@ class ControllerState:
                        missing=int(z["faults"][0]), frozen=int(z["faults"][1]),
                        freeze_yd=float(z["faults"][2]), sensor_ok=float(z["faults"][3]),
                        id_quiet=int(z["faults"][4]), y_raw=float(z["faults"][5]),
-                       comm=z["comm"].copy(), hist=z["hist"].copy())
+                       comm=z["comm"].copy(), hist=z["hist"].copy(), level=int(z["level"]))
         except (ValueError, KeyError, OSError) as exc:
             raise ValueError(f"not a serialised controller state: {exc}") from None
 
@@ -225,7 +230,7 @@ class Controller:
                 cfg.probe_u_max, cfg.probe_hold, cfg.bias_angle, cfg.excitation_rms_ratio,
                 cfg.excitation_omega_min, cfg.excitation_omega_max, cfg.excitation_n,
                 cfg.excitation_seed, cfg.excitation_taper, cfg.guard, cfg.guard_factor,
-                cfg.guard_interval, cfg.guard_lookahead)
+                cfg.guard_interval, cfg.guard_lookahead, cfg.guard_recover)
         self.active = []
         for mdl in self.models:
             if cfg.track_adapt == "constants":
@@ -246,7 +251,18 @@ class Controller:
         self._change_detection_setup()
         # repeated samples remembered (to undo a stuck sensor's samples before it was flagged)
         self.n_hist = int(math.ceil(cfg.stuck_time / cfg.T - 1e-9)) + 2
+        # smoothing levels (noise.py): observer bandwidth and output filter, chosen at the start
+        # of tracking from the noise measured while commissioning; level 0 is the design itself
+        self.levels = [(cfg.eta, 0.0, math.nan)]
+        if (math.isfinite(cfg.du_noise) and self.adaptive is not None and cfg.extended
+                and self.backstepping.analytic and jac is not None):
+            self.levels = level_constants(cfg, self.backstepping.form_num, self.sigma_gain)
+        self.observers = [self.observer] + [
+            Observer(m, eta, cfg.L, cfg.extended, cfg.observer_substeps, jac,
+                     as_printed=cfg.as_printed) for eta, _, _ in self.levels[1:]]
+        self.kernels = [self.kernel] + [None] * (len(self.levels) - 1)
         self.fast = FastStep(self, self.kernel) if FastStep.applies(self) else None
+        self.fasts = [self.fast] + [None] * (len(self.levels) - 1)
         self._all_outputs = None               # (names, reader) of outputs(), made on first use
         # diag layout: y_d | z (m) | x_d (m) | f_hat (m) | g_hat (m)
         self._diag_len = 1 + 4 * m
@@ -338,7 +354,7 @@ class Controller:
                 raise ControllerError(
                     f"measurement y missing (NaN) for {state.missing + 1} consecutive samples at "
                     f"t={self.time(state):.4f} s (max_missing={self.config.max_missing})")
-        fast = self.fast
+        fast = self.fast if state.level == 0 else self._fast_at(state.level)
         if fast is not None and y == y and state.k > 0 and state.missing == 0:
             # A repeated value (an encoder at rest) is an ordinary sample unless it makes the
             # sensor stuck (_freeze_check): the kernel takes it, the repeat count is kept here.
@@ -469,6 +485,9 @@ class Controller:
             work.diag[1 + m:1 + 2 * m] = out["x_d"]
         if math.isfinite(cfg.u_max):
             u = min(max(u, -cfg.u_max), cfg.u_max)
+        a = self.levels[work.level][1]
+        if a > 0.0 and t_idx >= 0:
+            u = a * work.u + (1.0 - a) * u      # output filter of the smoothing level
         if not math.isfinite(u):
             raise ControllerError(f"control u={u!r} at t={t_idx * T:.4f} s is not finite "
                                   f"(x_hat={x!r})")
@@ -483,15 +502,17 @@ class Controller:
                           open_loop: bool = False) -> None:
         cfg, T = self.config, self.config.T
         if self.kernel is not None:
+            km = self.kernel if work.level == 0 else self._kernel_at(work.level)
             theta = work.theta[0] if self._observer_uses_model(work) else self.theta_prior[0]
-            rc = self.kernel.observer_advance(theta, work.xe, work.y_prev, y, u_prev, T,
-                                              cfg.observer_substeps, open_loop)
+            rc = km.observer_advance(theta, work.xe, work.y_prev, y, u_prev, T,
+                                     cfg.observer_substeps, open_loop)
             if rc:
                 raise ControllerError(f"observer state became non-finite: {work.xe!r}"
                                       if rc == 2 else "ANFIS firing strengths vanish "
                                       f"(x_hat={work.xe!r} far outside the premise range)")
         else:
-            self.observer.advance(work.xe, work.y_prev, y, u_prev, T, F, grad_F1, open_loop)
+            self.observers[work.level].advance(work.xe, work.y_prev, y, u_prev, T, F, grad_F1,
+                                               open_loop)
 
     def _freeze_check(self, s: ControllerState, y: float) -> None:
         """Before anything learns from ``y``: count repeats of the same value.
@@ -560,6 +581,7 @@ class Controller:
         if cfg.extrapolate_rules and cfg.identify and s.P[0].shape[0] == self.models[0].n_params:
             for mdl, t, P in zip(self.models, s.theta, s.P):
                 mdl.extrapolate_rules(t, P, cfg.P0)
+        s.level = self._smoothing_level(s)
         s.phase = PHASE_TRACKING
         s.xi = s.xe[:m].copy()
         s.theta_ref = [t.copy() for t in s.theta]
@@ -567,6 +589,37 @@ class Controller:
         for j, (mdl, act) in enumerate(zip(self.models, self.active)):
             n = mdl.n_params if act is None else len(act)
             s.P[j] = cfg.track_P0 * np.eye(n)
+
+    def _smoothing_level(self, s: ControllerState) -> int:
+        """The first level whose predicted noise-induced RMS du is within ``du_noise``
+        (noise.py), from the noise measured while commissioning and the identified input gain."""
+        if len(self.levels) == 1:
+            return 0
+        noise = AdaptiveExcitation.noise_std(s.comm)
+        mdl = self.models[0]
+        g = abs(mdl.g_value(s.xe[:self.m], s.theta[0]))
+        g = max(g, self.config.g_min, 1e-300)
+        for j, (_, _, S) in enumerate(self.levels):
+            if math.isfinite(S) and noise * S / g <= self.config.du_noise:
+                return j
+        finite = [j for j, (_, _, S) in enumerate(self.levels) if math.isfinite(S)]
+        return min(finite, key=lambda j: self.levels[j][2]) if finite else 0
+
+    def _kernel_at(self, level: int):
+        km = self.kernels[level]
+        if km is None:
+            obs = self.observers[level]
+            km = self.kernels[level] = KernelModel(self.kernel.lib, self.config.structure,
+                                                   self.models[0], obs.gain, obs.jac_inv)
+        return km
+
+    def _fast_at(self, level: int):
+        if self.fast is None:
+            return None
+        fast = self.fasts[level]
+        if fast is None:
+            fast = self.fasts[level] = FastStep(self, self._kernel_at(level))
+        return fast
 
     def _advance_identified_system(self, s: ControllerState, u: float, F) -> None:
         """RK4 of the identified system (4), ``xi' = F_hat(xi, u)``, over one sample."""
