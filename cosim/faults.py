@@ -5,10 +5,11 @@ at the communication points (applied in this order)::
 
     [[faults]]
     connection = "plant.y -> controller.y"
-    freeze = [20.0, 0.5]          # from t = 20 s the value stays at its last value for 0.5 s
-    quantization = 4096           # an encoder of 4096 counts per revolution (2 pi rad)
     noise_std = 1e-3              # white Gaussian noise [same unit as the signal]
     seed = 1                      # of the noise (deterministic runs)
+    quantization = 4096           # an encoder of 4096 counts per revolution (2 pi rad), after
+                                  # the noise
+    freeze = [20.0, 0.5]          # from t = 20 s the value stays at its last value for 0.5 s
     dropouts = [[12.0, 1], [18.0, 10]]   # NaN for 1 sample at 12 s, for 10 samples from 18 s
 
 The measured value the destination receives is what the recorder sees as its input column.
@@ -51,11 +52,11 @@ class FaultState:
     def apply(self, value: float, t: float) -> float:
         """The value delivered at time ``t`` for the true ``value``."""
         f = self.fault
-        if f.quantization:
-            q = 2.0 * math.pi / f.quantization
-            value = q * math.floor(value / q + 0.5)
         if f.noise_std:
             value = value + f.noise_std * float(self.rng.standard_normal())
+        if f.quantization:                 # an encoder reads the (noisy) angle
+            q = 2.0 * math.pi / f.quantization
+            value = q * math.floor(value / q + 0.5)
         if f.freeze is not None:
             t0, dur = f.freeze
             if t0 - _EPS <= t < t0 + dur - _EPS:

@@ -33,6 +33,9 @@ Schema (every key optional unless marked)::
     [[events]]                 # timed parameter changes
     time = 15.0
     set = { "plant.m_p" = 4.0 }
+    [[events]]                 # ... or relative to the variable's start value (the scenario's
+    time = 25.0                #     [start] value, else the model's): here 2 x the start payload
+    scale = { "plant.m_p" = 2.0 }
 
     [record]
     variables = ["plant.y", "controller.y_d", ...]   # CSV column order
@@ -124,11 +127,13 @@ class Connection:
 
 @dataclass(frozen=True)
 class Event:
-    """At ``time`` set ``instance.variable`` to ``value``."""
+    """At ``time`` set ``instance.variable`` to ``value`` (``relative``: to ``value`` times its
+    start value)."""
 
     time: float
     target: tuple[str, str]
     value: Any
+    relative: bool = False
 
 
 @dataclass(frozen=True)
@@ -418,20 +423,26 @@ def parse_scenario(data: dict, name: str = "scenario", source: Path | None = Non
             w = f"events[{i}]"
             if not isinstance(ev, dict):
                 raise ScenarioError(f"{ctx}: {w} must be a table with 'time' and 'set'")
-            _no_unknown(ctx, w, ev, {"time", "set"})
-            if "time" not in ev or "set" not in ev:
-                raise ScenarioError(f"{ctx}: {w} needs both 'time' and 'set'")
+            _no_unknown(ctx, w, ev, {"time", "set", "scale"})
+            if "time" not in ev or ("set" in ev) == ("scale" in ev):
+                raise ScenarioError(f"{ctx}: {w} needs 'time' and one of 'set' (values) and "
+                                    "'scale' (factors of the start values)")
             t = _number(ctx, f"{w}.time", ev["time"])
             if t <= start_time + _TIME_EPS:
                 raise ScenarioError(f"{ctx}: {w}.time = {t:g} is not after start_time = "
                                     f"{start_time:g} (use [start] for initial values)")
-            sets = _table(ctx, f"{w}.set", ev["set"])
+            key = "set" if "set" in ev else "scale"
+            sets = _table(ctx, f"{w}.{key}", ev[key])
             if not sets:
-                raise ScenarioError(f"{ctx}: {w}.set is empty")
+                raise ScenarioError(f"{ctx}: {w}.{key} is empty")
             for qname, v in _flatten(sets):
-                target = _qualified(ctx, f"{w}.set key", qname)
-                check_inst(target[0], f"{w}.set")
-                events.append(Event(t, target, _scalar_value(ctx, qname, v)))
+                target = _qualified(ctx, f"{w}.{key} key", qname)
+                check_inst(target[0], f"{w}.{key}")
+                value = _scalar_value(ctx, qname, v)
+                if key == "scale" and (isinstance(value, (bool, str))):
+                    raise ScenarioError(f"{ctx}: {w}.scale '{qname}' must be a number (a "
+                                        f"factor of the start value), got {value!r}")
+                events.append(Event(t, target, value, relative=key == "scale"))
     events.sort(key=lambda e: e.time)  # stable: same-time events keep file order
 
     # sensor faults on connections
@@ -908,7 +919,20 @@ def bind(sc: Scenario, algorithm: str | None = None) -> Plan:
                                 "unconnected inputs can change during a run")
         if r.type == "String":
             raise ScenarioError(f"{ctx}: event sets String '{r.qualified}': not supported")
-        value = _coerce(f"{ctx}: event at t = {ev.time:g}", r, ev.value)
+        value = ev.value
+        if ev.relative:
+            if r.type != "Real":
+                raise ScenarioError(f"{ctx}: event at t = {ev.time:g} scales '{r.qualified}', "
+                                    f"a {r.type}; only Real variables can be scaled")
+            base = next((v for q, v in start if (q.instance, q.name) == ev.target), None)
+            if base is None:
+                mv = by_name[r.instance][r.name]
+                base = float(mv.start) if mv.start is not None else None
+            if base is None:
+                raise ScenarioError(f"{ctx}: event at t = {ev.time:g} scales "
+                                    f"'{r.qualified}', which has no start value")
+            value = float(base) * float(ev.value)
+        value = _coerce(f"{ctx}: event at t = {ev.time:g}", r, value)
         k = int(math.ceil((ev.time - sc.start_time) / sc.step - 1e-6))
         if k >= sc.n_steps:
             continue  # after the stop time: never applied

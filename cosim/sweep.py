@@ -16,6 +16,9 @@ Schema (every key optional unless marked)::
     engine    = "fmpy"           # or "libcosim" (Jacobi)
     timeout   = 3600.0           # [s] wall-clock limit of one run
     metric    = "rms_e"          # the summary metric of study.json's worst case and the figures
+    anchor    = "exact"          # also run every sample with this baseline controller of
+                                 # cosim.compare (the exact-model anchor is told the plant):
+                                 # study.json then has its figures and the ratios to them
 
     [[faults]]                   # sensor faults added to the base scenario's (cosim.faults;
     connection = "plant.y -> controller.y"   # fmpy engine), faults[0] the first of all
@@ -200,6 +203,7 @@ class Study:
     draws: tuple[Draw, ...]
     divergence: Divergence = field(default_factory=Divergence)
     faults: tuple[dict, ...] = ()  # [[faults]] tables added to the base scenario's
+    anchor: str | None = None  # a baseline controller of cosim.compare run on every sample
 
     @property
     def varied(self) -> tuple[str, ...]:
@@ -214,7 +218,8 @@ class Study:
     @property
     def n_runs(self) -> int:
         n = math.prod(len(a.values) for a in self.grid)
-        return n * (self.samples if self.samples is not None else 1)
+        n *= self.samples if self.samples is not None else 1
+        return n * (2 if self.anchor else 1)
 
 
 @dataclass(frozen=True)
@@ -226,6 +231,7 @@ class RunSpec:
     grid_index: tuple[int, ...]
     sample: int | None
     values: tuple[tuple[str, Any], ...]
+    controller: str = "nfbc"  # "nfbc" (the scenario's own) or the study's anchor
 
     @property
     def value_map(self) -> dict[str, Any]:
@@ -234,7 +240,8 @@ class RunSpec:
 
 _TOP = {"description", "scenario", "stop_time", "engine", "timeout", "metric", "faults", "set",
         "grid",
-        "random", "divergence"}
+        "random", "divergence", "anchor"}
+ANCHORS = ("exact", "pid")
 _DRAW_KINDS = ("rel", "uniform", "normal", "loguniform", "integers", "choice", "seed")
 
 
@@ -511,6 +518,10 @@ def parse_study(data: dict, name: str = "study", source: Path | None = None) -> 
                 raise StudyError(f"{ctx}: divergence.{k} must be > 0, got {v:g}")
         divergence = Divergence(**kw)
 
+    anchor = data.get("anchor")
+    if anchor is not None and anchor not in ANCHORS:
+        raise StudyError(f"{ctx}: 'anchor' must be one of {', '.join(ANCHORS)} (a baseline "
+                         f"controller of cosim.compare), got {anchor!r}")
     faults = data.get("faults", [])
     if not isinstance(faults, list) or not all(isinstance(f, dict) for f in faults):
         raise StudyError(f"{ctx}: 'faults' must be an array of tables ([[faults]], as in a "
@@ -519,7 +530,8 @@ def parse_study(data: dict, name: str = "study", source: Path | None = None) -> 
     return Study(name=name, source=source, description=description, scenario=scenario,
                  stop_time=stop_time, engine=engine, timeout=timeout, metric=metric,
                  fixed=tuple(fixed), grid=tuple(grid), samples=samples, seed=seed,
-                 draws=tuple(draws), divergence=divergence, faults=tuple(faults))
+                 draws=tuple(draws), divergence=divergence, faults=tuple(faults),
+                 anchor=anchor)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -581,6 +593,10 @@ def expand(study: Study, nominal: Mapping[str, float]) -> list[RunSpec]:
                      for d in study.draws] if s is not None else []
             values = tuple(point + drawn)
             runs.append(RunSpec(run_id(values, s), len(runs), tuple(gidx), s, values))
+    if study.anchor:  # the same samples again with the anchor controller
+        for r in list(runs):
+            rid = run_id(r.values + (("controller", study.anchor),), r.sample)
+            runs.append(replace(r, run_id=rid, index=len(runs), controller=study.anchor))
     ids = Counter(r.run_id for r in runs)
     dup = next((i for i, c in ids.items() if c > 1), None)
     if dup is not None:  # pragma: no cover - distinct grid values and sample indices
@@ -663,8 +679,32 @@ def _stats(xs: Sequence[float]) -> dict[str, Any]:
     return out
 
 
+def _recovery_names(recs: Iterable[Mapping]) -> list[str]:
+    names = {k for rec in recs for k in rec.get("metrics", {}) if k.startswith("recovery_")}
+    return sorted(names, key=lambda k: float(k[len("recovery_"):-1]))
+
+
+def _counted(done: Sequence[Mapping]) -> dict[str, Any]:
+    """Status counts, success rate and percentiles of the metrics over ``done`` (ok runs); a
+    recovery that never settled counts as unsettled (and is left out of its percentiles)."""
+    counts = {s: 0 for s in STATUSES}
+    for rec in done:
+        counts[rec["status"]] = counts.get(rec["status"], 0) + 1
+    ok = [rec for rec in done if rec["status"] == "ok"]
+    names = list(SUMMARISED) + _recovery_names(done)
+    out = {"finished": len(done), "status_counts": counts,
+           "success_rate": (len(ok) / len(done)) if done else None,
+           "metrics": {m: _stats([rec["metrics"].get(m) for rec in ok]) for m in names}}
+    for m in _recovery_names(done):
+        out["metrics"][m]["unsettled"] = sum(1 for rec in ok if rec["metrics"].get(m) is None)
+    return out
+
+
 def aggregate(study: Study, runs: Sequence[RunSpec], records: Mapping[str, Mapping]) -> dict:
-    """The content of ``study.json`` (pure): counts, success rate, percentiles, worst case."""
+    """The content of ``study.json`` (pure): counts, success rate, percentiles, worst case; with an
+    anchor, the anchor's figures (same samples) and the ratios of the percentiles to them."""
+    anchor_runs = [r for r in runs if r.controller != "nfbc"]
+    runs = [r for r in runs if r.controller == "nfbc"]
     done = [records[r.run_id] for r in runs if r.run_id in records]
     counts = {s: 0 for s in STATUSES}
     for rec in done:
@@ -678,8 +718,8 @@ def aggregate(study: Study, runs: Sequence[RunSpec], records: Mapping[str, Mappi
         worst = {"run_id": w["run_id"], "index": w["index"], "values": w["values"],
                  metric: w["metrics"][metric],
                  **{k: w["metrics"].get(k) for k in SUMMARISED if k != metric}}
-    names = [metric] + [m for m in SUMMARISED if m != metric]
-    return {
+    names = [metric] + [m for m in SUMMARISED if m != metric] + _recovery_names(done)
+    out = {
         "study": study.name,
         "description": study.description,
         "study_file": str(study.source) if study.source else None,
@@ -694,21 +734,35 @@ def aggregate(study: Study, runs: Sequence[RunSpec], records: Mapping[str, Mappi
         "seed": study.seed,
         "runs": len(runs),
         "finished": len(done),
-        "complete": len(done) == len(runs),
+        "complete": len(done) == len(runs) and all(r.run_id in records for r in anchor_runs),
         "status_counts": counts,
         "success_rate": (len(ok) / len(done)) if done else None,
         "metric": metric,
         "percentiles_over": "runs with status ok",
         "metrics": {m: _stats([rec["metrics"].get(m) for rec in ok]) for m in names},
         "worst_case": worst,
+        "anchor": None,
         "failures": [{"run_id": rec["run_id"], "index": rec["index"], "values": rec["values"],
                       "status": rec["status"], "message": rec["message"]}
                      for rec in sorted(done, key=lambda r: r["index"])
                      if rec["status"] != "ok"][:200],
     }
+    for m in _recovery_names(done):
+        out["metrics"][m]["unsettled"] = sum(1 for rec in ok if rec["metrics"].get(m) is None)
+    if study.anchor:
+        adone = [records[r.run_id] for r in anchor_runs if r.run_id in records]
+        anc = {"controller": study.anchor, "runs": len(anchor_runs), **_counted(adone)}
+        ratios = {}
+        for m, st in out["metrics"].items():
+            a_st = anc["metrics"].get(m, {})
+            ratios[m] = {p: (st[p] / a_st[p] if _finite(st.get(p)) and _finite(a_st.get(p))
+                             and a_st[p] > 0 else None) for p in ("p50", "p95")}
+        anc["ratio"] = ratios   # this controller's percentile over the anchor's
+        out["anchor"] = anc
+    return out
 
 
-_FIXED_COLS = ("run_id", "index", "sample")
+_FIXED_COLS = ("run_id", "index", "sample", "controller")
 _STATUS_COLS = ("status", "message", "failed_instance", "steps_completed", "steps",
                 "wall_time_s", "cpu_time_s", "worker")
 
@@ -731,7 +785,7 @@ def table(study: Study, runs: Sequence[RunSpec], records: Mapping[str, Mapping],
         if rec is None:
             continue
         vals = r.value_map
-        row: list[Any] = [r.run_id, r.index, r.sample]
+        row: list[Any] = [r.run_id, r.index, r.sample, r.controller]
         for n in study.varied:
             row.append(vals[n])
             if n in rel:
@@ -809,6 +863,8 @@ def make_figures(study: Study, runs: Sequence[RunSpec], records: Mapping[str, Ma
     out_dir = Path(out_dir)
     metric = study.metric
     paths = []
+    anchor_runs = [r for r in runs if r.controller != "nfbc"]
+    runs = [r for r in runs if r.controller == "nfbc"]
 
     def value(rec: Mapping | None) -> float:
         if rec is None or rec["status"] != "ok":
@@ -884,7 +940,15 @@ def make_figures(study: Study, runs: Sequence[RunSpec], records: Mapping[str, Ma
             bins = (np.geomspace(fin.min(), fin.max(), 25) if logx
                     else min(25, max(5, fin.size // 3)))
             a1.hist(fin, bins=bins, color="C0", edgecolor="w")
-            a2.step(fin, np.arange(1, fin.size + 1) / len(runs), where="post")
+            a2.step(fin, np.arange(1, fin.size + 1) / len(runs), where="post",
+                    label="this controller" if anchor_runs else None)
+            if anchor_runs:
+                av = np.asarray([value(records.get(r.run_id)) for r in anchor_runs])
+                af = np.sort(av[np.isfinite(av)])
+                if af.size:
+                    a2.step(af, np.arange(1, af.size + 1) / len(anchor_runs), where="post",
+                            color="C3", ls="--", label=f"anchor: {study.anchor}")
+                a2.legend(loc="lower right", fontsize=8)
             for p in (50, 95):
                 q = float(np.percentile(fin, p))
                 a2.axvline(q, color="0.5", ls=":", lw=1)
@@ -985,7 +1049,7 @@ def execute_run(task: RunTask, work_dir: Path | None = None) -> dict[str, Any]:
     rec: dict[str, Any] = {
         "run_id": spec.run_id, "index": spec.index, "sample": spec.sample,
         "grid_index": list(spec.grid_index), "values": dict(spec.values),
-        "status": "error", "message": None, "failed_instance": None, "steps_completed": 0,
+        "controller": spec.controller, "status": "error", "message": None, "failed_instance": None, "steps_completed": 0,
         "steps": task.scenario.n_steps, "wall_time_s": None, "cpu_time_s": None,
         "worker": f"{os.uname().nodename}:{os.getpid()}", "metrics": {}, "summary": None,
     }
@@ -1141,6 +1205,8 @@ class Prepared:
     fmu_files: dict[str, Path]  # sha256 -> client-side path
     fingerprint: str
     manifest: dict[str, Any]
+    anchor_fmu: Path | None = None  # the anchor controller's FMU (client side)
+    anchor_sha: str | None = None
 
     def task(self, spec: RunSpec) -> RunTask:
         items = self.study.fixed + spec.values
@@ -1152,8 +1218,17 @@ class Prepared:
             if ft is not None:
                 faults[ft[0]] = replace(faults[ft[0]], **{ft[1]: v})
         sc = replace(sc, faults=tuple(faults))
+        sha = dict(self.fmu_sha)
+        if spec.controller != "nfbc":
+            from .compare import CONTROLLERS, for_controller
+
+            try:
+                sc, _ = for_controller(sc, CONTROLLERS[spec.controller], fmu_path=self.anchor_fmu)
+            except ScenarioError as exc:
+                raise StudyError(f"{self.study.name}: anchor '{spec.controller}': {exc}") from None
+            sha["controller"] = self.anchor_sha
         return RunTask(spec, sc, self.study.engine, self.study.timeout, self.study.divergence,
-                       tuple(self.fmu_sha.items()))
+                       tuple(sha.items()))
 
 
 def _check_fault_value(name: str, field_: str, v: Any, where: str) -> None:
@@ -1223,9 +1298,22 @@ def base_scenario(study: Study, root: Path | None = None,
     return base
 
 
-def prepare(study: Study, base: Scenario) -> Prepared:
+def anchor_fmu_path(study: Study, root: Path | None = None) -> Path | None:
+    """The FMU of the study's anchor controller (``dist/...`` of cosim.compare), or None."""
+    if not study.anchor:
+        return None
+    from .compare import CONTROLLERS
+    from .scenario import PROJECT_ROOT, read_model
+
+    path = Path(root or PROJECT_ROOT) / CONTROLLERS[study.anchor].fmu
+    read_model(path, f"{study.anchor} anchor")   # a one-line error when it is missing
+    return path
+
+
+def prepare(study: Study, base: Scenario, anchor_fmu: Path | None = None) -> Prepared:
     """Expand the runs of ``study`` on ``base`` (:func:`base_scenario`), fingerprint the study,
-    and check that its first run binds and every varied value fits its variable's type."""
+    and check that its first run binds and every varied value fits its variable's type.
+    ``anchor_fmu``: the anchor controller's FMU (default: :func:`anchor_fmu_path`)."""
     from .scenario import bind
 
     algorithm = "jacobi" if study.engine == "libcosim" else None
@@ -1237,6 +1325,11 @@ def prepare(study: Study, base: Scenario) -> Prepared:
         fmu_sha[f.name] = sha
         files[sha] = Path(f.path)
     prep = Prepared(study, base, runs, nominal, fmu_sha, files, "", {})
+    if study.anchor:
+        path = Path(anchor_fmu) if anchor_fmu is not None else anchor_fmu_path(study)
+        prep.anchor_fmu, prep.anchor_sha = path, _sha256_bytes(path.read_bytes())
+        files[prep.anchor_sha] = path
+        bind(prep.task(next(r for r in runs if r.controller != "nfbc")).scenario, algorithm)
     first = prep.task(runs[0])
     plan = bind(first.scenario, algorithm)
     _check_value_types(plan, study, runs)
@@ -1249,6 +1342,7 @@ def prepare(study: Study, base: Scenario) -> Prepared:
         "divergence": [study.divergence.max_abs_e, study.divergence.max_abs_y],
         "faults": [_plain(dataclasses.asdict(f)) for f in base.faults],
         "fmus": fmu_sha,
+        "anchor": [study.anchor, prep.anchor_sha] if study.anchor else None,
     }
     prep.fingerprint = _sha256_bytes(_canonical(ident).encode())[:16]
     prep.manifest = {
@@ -1494,7 +1588,15 @@ def run_study(study: Study, out_dir: Path, *, root: Path | None = None,
     """
     say = log or (lambda s: None)
     base = _snapshot_fmus(out_dir, base_scenario(study, root, stop_time), resume, say)
-    prep = prepare(study, base)
+    anchor = anchor_fmu_path(study, root)
+    if anchor is not None:   # the study's own copy, like the base scenario's FMUs
+        data = anchor.read_bytes()
+        dest = Path(out_dir) / "fmus" / _sha256_bytes(data)[:16] / anchor.name
+        if not dest.is_file():
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            dest.write_bytes(data)
+        anchor = dest
+    prep = prepare(study, base, anchor)
     outputs = _Outputs(prep, out_dir, resume)
     pending = [r for r in prep.runs if r.run_id not in outputs.records]
     n_failed0 = sum(1 for r in outputs.records.values() if r["status"] != "ok")
@@ -1582,6 +1684,7 @@ def run_study(study: Study, out_dir: Path, *, root: Path | None = None,
 def _collect(f: Any, spec: RunSpec) -> dict:
     """A finished future's record; a task that raised (its worker died) becomes ``crashed``."""
     base = {"run_id": spec.run_id, "index": spec.index, "sample": spec.sample,
+            "controller": spec.controller,
             "grid_index": list(spec.grid_index), "values": dict(spec.values),
             "failed_instance": None, "steps_completed": None, "steps": None,
             "wall_time_s": None, "cpu_time_s": None, "worker": None, "metrics": {}}

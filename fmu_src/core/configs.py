@@ -92,6 +92,9 @@ class ControllerConfig:
     cf_omega: float = 200.0
     cf_zeta: float = 1.0
     u_max: float = math.inf              # output limit [N.m]; K_hat holds while u saturates
+    x_bound: float = 20.0                # |x_hat_1| beyond it (and |x_hat_i| beyond it (2/eta)^(i-1),
+    #                                      sigma_hat likewise): the estimates ran away, an error
+    u_bound: float = 1.0e6               # |u| beyond it: the control ran away, an error
     # sensor faults: NaN is a missing sample (held, flagged), +-Inf an invalid one (refused)
     max_missing: int = 50                # consecutive missing samples bridged on the model (0: none)
     stuck_time: float = 0.05             # y frozen this long while y_d moves: sensor flagged stuck [s]
@@ -163,6 +166,9 @@ class ControllerConfig:
               "must be 'fixed' or 'adaptive'")
         check(self.du_noise > 0, "du_noise", self.du_noise, "must be > 0 [N.m] (inf: off)")
         check(self.u_max > 0, "u_max", self.u_max, "output limit must be > 0 (inf: none)")
+        for name in ("x_bound", "u_bound"):
+            v = getattr(self, name)
+            check(v > 0 and not math.isnan(v), name, v, "must be > 0 (inf: no bound)")
         check(isinstance(self.excitation_seed, int) and not isinstance(self.excitation_seed, bool)
               and self.excitation_seed >= 0, "excitation_seed", self.excitation_seed,
               "must be an integer >= 0")

@@ -30,8 +30,9 @@ from .observer import Observer
 __all__ = ["LEVELS", "noise_gain", "level_constants"]
 
 # (factor on eta, output filter time constant tau_u [s]); level 0 is the design itself
-LEVELS = ((1.0, 0.0), (1.0, 0.005), (1.0, 0.01), (1.0, 0.015), (1.0, 0.02), (1.25, 0.02),
-          (1.5, 0.02), (2.0, 0.02), (2.5, 0.02), (3.0, 0.02))
+# (measured: beyond (1.25, 0.02) the tracking error grows faster than du falls, and at 1e-3 rad
+# of noise du no longer falls below about 3 N.m: the ladder stops there)
+LEVELS = ((1.0, 0.0), (1.0, 0.005), (1.0, 0.01), (1.0, 0.015), (1.0, 0.02), (1.25, 0.02))
 
 
 def filter_coefficient(tau_u: float, T: float) -> float:

@@ -261,6 +261,10 @@ class Controller:
             Observer(m, eta, cfg.L, cfg.extended, cfg.observer_substeps, jac,
                      as_printed=cfg.as_printed) for eta, _, _ in self.levels[1:]]
         self.kernels = [self.kernel] + [None] * (len(self.levels) - 1)
+        n_obs = self.observer.n
+        self._x_bounds = cfg.x_bound * (2.0 / cfg.eta) ** np.minimum(np.arange(n_obs), m)
+        self._x_names = [f"x_hat[{i + 1}]" for i in range(m)] + (["sigma_hat"] if cfg.extended
+                                                                  else [])
         self.fast = FastStep(self, self.kernel) if FastStep.applies(self) else None
         self.fasts = [self.fast] + [None] * (len(self.levels) - 1)
         self._all_outputs = None               # (names, reader) of outputs(), made on first use
@@ -354,6 +358,7 @@ class Controller:
                 raise ControllerError(
                     f"measurement y missing (NaN) for {state.missing + 1} consecutive samples at "
                     f"t={self.time(state):.4f} s (max_missing={self.config.max_missing})")
+        self._check_bounds(state)
         fast = self.fast if state.level == 0 else self._fast_at(state.level)
         if fast is not None and y == y and state.k > 0 and state.missing == 0:
             # A repeated value (an encoder at rest) is an ordinary sample unless it makes the
@@ -589,6 +594,31 @@ class Controller:
         for j, (mdl, act) in enumerate(zip(self.models, self.active)):
             n = mdl.n_params if act is None else len(act)
             s.P[j] = cfg.track_P0 * np.eye(n)
+
+    def _check_bounds(self, s: ControllerState) -> None:
+        """Refuse to go on from a state whose estimates ran away (bounded internals).
+
+        For a measurement that no plant of the class could produce (a sensor fault, a made-up
+        signal) the controller's own loop -- observer, model, control law -- is not stable:
+        without this its estimates grow without bound. Every estimate has a bound far beyond any
+        plausible motion (``x_bound`` for ``x_hat_1``, times ``2/eta`` per derivative, the same
+        again for ``sigma_hat``; ``u_bound`` for u): the first step from a state beyond one stops
+        with an error naming it (the state is kept as it was).
+        """
+        xe, b = s.xe, self._x_bounds
+        if not (np.all(np.abs(xe) <= b) and abs(s.u) <= self.config.u_bound):
+            names = self._x_names
+            for j in range(len(xe)):
+                if not abs(xe[j]) <= b[j]:
+                    raise ControllerError(
+                        f"the estimate {names[j]}={xe[j]:.4g} ran away (bound {b[j]:.3g}) at "
+                        f"t={self.time(s) - self.config.T:.4f} s: the measurements are not those "
+                        "of a plant the controller can follow (sensor fault, or a plant beyond "
+                        "its class); x_hat=" + np.array2string(xe, precision=4))
+            raise ControllerError(
+                f"the control u={s.u:.4g} ran away (u_bound {self.config.u_bound:g}) at "
+                f"t={self.time(s) - self.config.T:.4f} s: the measurements are not those of a "
+                "plant the controller can follow (sensor fault, or a plant beyond its class)")
 
     def _smoothing_level(self, s: ControllerState) -> int:
         """The first level whose predicted noise-induced RMS du is within ``du_noise``
