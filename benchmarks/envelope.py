@@ -11,6 +11,8 @@ ratio to the anchor). A research tool: the shipped studies are the measurement o
 """
 from __future__ import annotations
 
+import os
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")   # small matrices: threads only cost
 import argparse
 import json
 import math

@@ -120,7 +120,8 @@ class ControllerConfig:
     bias_period: float = 8.0
     excitation_taper: float = 0.5
     # adaptive commissioning (excitation.AdaptiveExcitation): a gain probe, then an excitation
-    # scaled from the measured static gain; "fixed" uses the amplitudes above as they are
+    # scaled from the measured static gain; "fixed" uses the amplitudes above as they are (so
+    # does "adaptive" with less than 4 s of excitation, commissioning_time - settle_time)
     commissioning: str = "fixed"         # "fixed" | "adaptive"
     y_max: float = 1.6                   # |y| bound of commissioning [rad] (beyond: an error)
     probe_y: float = 0.3                 # output motion that ends the gain probe [rad]

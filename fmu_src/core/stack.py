@@ -43,6 +43,7 @@ from .structure import Known
 __all__ = ["Controller", "ControllerState"]
 
 PHASE_COMMISSIONING, PHASE_TRACKING = 0, 1
+ADAPTIVE_MIN_TIME = 4.0   # [s] of excitation below which adaptive commissioning is the fixed one
 
 
 @dataclass
@@ -224,7 +225,8 @@ class Controller:
                                      cfg.excitation_n, cfg.excitation_seed, cfg.bias_amplitude,
                                      cfg.bias_period, cfg.excitation_taper)
         self.adaptive = None
-        if cfg.commissioning == "adaptive" and self.n_comm > 0:
+        # the gain probe and its hold take 1-2 s; a shorter excitation keeps the fixed one
+        if cfg.commissioning == "adaptive" and self.n_excite * cfg.T >= ADAPTIVE_MIN_TIME:
             self.adaptive = AdaptiveExcitation(
                 cfg.T, self.n_excite, cfg.y_max, cfg.probe_y, cfg.probe_u0, cfg.probe_doubling,
                 cfg.probe_u_max, cfg.probe_hold, cfg.bias_angle, cfg.excitation_rms_ratio,
