@@ -9,8 +9,8 @@ output ``u`` (time constant ``tau_u``; the observer and the identifier see the f
 
 ``beta_hat u = form_num . x_hat - sigma_hat - alpha_hat(x_hat)``. :func:`noise_gain` closes the
 loop on the observer's own model of the plant (a chain of ``m`` integrators driven by
-``beta_hat u``, ``alpha_hat`` left out), feeds a unit impulse into the measurement (the observer's
-own RK4 sub-steps, ``y`` interpolated, ``u`` held and filtered) and returns the H2 norm ``S`` of
+``beta_hat u``, ``alpha_hat`` left out), and returns, for white noise of unit std on the measurement (the observer's own RK4 sub-steps,
+``y`` interpolated, ``u`` held and filtered), the H2 norm ``S`` (discrete Lyapunov equation) of
 ``beta_hat (u_k - u_(k-1))`` (infinite when that loop is not stable: the level is unusable):
 white noise of std ``s`` on ``y`` then gives an RMS change of ``u``
 of about ``s S / beta_hat`` per sample. The controller measures ``s`` while commissioning
@@ -23,8 +23,9 @@ import functools
 import math
 
 import numpy as np
-from scipy.linalg import expm
+from scipy.linalg import solve_discrete_lyapunov
 
+from .errors import ConfigError
 from .observer import Observer
 
 __all__ = ["LEVELS", "noise_gain", "level_constants"]
@@ -42,11 +43,12 @@ def filter_coefficient(tau_u: float, T: float) -> float:
 
 @functools.lru_cache(maxsize=256)
 def noise_gain(m: int, eta: float, L: tuple, substeps: int, T: float, form_x: tuple,
-               sigma_gain: float, a: float, n_samples: int = 0) -> float:
-    """H2 norm of ``beta_hat du`` for a unit impulse of ``y`` (see the module docstring)."""
+               sigma_gain: float, a: float) -> float:
+    """H2 norm of ``beta_hat du`` for white noise of unit std on ``y`` (module docstring);
+    ``inf`` when the loop is not stable."""
     obs = Observer(m, eta, L, True, substeps, np.eye(m))
     fx = np.asarray(form_x, float)
-    n = n_samples or int(round(max(4.0, 400.0 * eta) / T))
+    N = m + 1
 
     def F(x, w):
         out = np.empty(m)
@@ -56,38 +58,39 @@ def noise_gain(m: int, eta: float, L: tuple, substeps: int, T: float, form_x: tu
 
     # one sample of the observer is linear in (x_hat, y_(k-1), y_k, w): its matrices from the
     # observer's own integration of unit inputs
-    N = m + 1
-
     def one(xe, y_prev, y, w):
         xe = np.array(xe, float)
         obs.advance(xe, y_prev, y, w, T, F, None)
         return xe
 
     A = np.column_stack([one(np.eye(N)[j], 0.0, 0.0, 0.0) for j in range(N)])
-    b_prev, b_now, b_w = one(np.zeros(N), 1.0, 0.0, 0.0), one(np.zeros(N), 0.0, 1.0, 0.0), \
-        one(np.zeros(N), 0.0, 0.0, 1.0)
+    b_prev, b_now, b_w = (one(np.zeros(N), 1.0, 0.0, 0.0), one(np.zeros(N), 0.0, 1.0, 0.0),
+                          one(np.zeros(N), 0.0, 0.0, 1.0))
     c = np.concatenate([fx, [-sigma_gain]])
     # the plant as the observer's model: a chain of m integrators driven by w = beta u, held
-    M = np.zeros((m + 1, m + 1))
-    M[:m - 1, 1:m] = np.eye(m - 1)
-    M[m - 1, m] = 1.0
-    E = expm(M * T)
-    Phi, Gam = E[:m, :m], E[:m, m]
-    z = np.zeros(m)
-    xe = np.zeros(N)
-    w_prev = y_prev = 0.0
-    total = 0.0
-    for k in range(n):
-        y = z[0] + (1.0 if k == 0 else 0.0)
-        xe = A @ xe + b_prev * y_prev + b_now * y + b_w * w_prev
-        w = a * w_prev + (1.0 - a) * float(c @ xe)
-        total += (w - w_prev) ** 2
-        z = Phi @ z + Gam * w
-        w_prev, y_prev = w, y
-        if not math.isfinite(total) or total > 1e300:
-            return math.inf
-    tail = abs(w_prev) + float(np.abs(xe).sum()) + float(np.abs(z).sum())
-    return math.sqrt(total) if tail < 1e-6 * (1.0 + math.sqrt(total)) else math.inf
+    Phi = np.array([[T ** (j - i) / math.factorial(j - i) if j >= i else 0.0
+                     for j in range(m)] for i in range(m)])
+    Gam = np.array([T ** (m - i) / math.factorial(m - i) for i in range(m)])
+    # state s_k = (x_hat_k, w_k, y_k, z_(k+1)); noise n_(k+1) enters y_(k+1) = z_(k+1),1 + n
+    n_s = N + 2 + m
+
+    def step(sv, noise):
+        xe, w, y, z = sv[:N], sv[N], sv[N + 1], sv[N + 2:]
+        y1 = z[0] + noise
+        xe1 = A @ xe + b_prev * y + b_now * y1 + b_w * w
+        w1 = a * w + (1.0 - a) * float(c @ xe1)
+        z1 = Phi @ z + Gam * w1
+        return np.concatenate([xe1, [w1, y1], z1]), w1 - w
+
+    cols = [step(np.eye(n_s)[j], 0.0) for j in range(n_s)]
+    Fm = np.column_stack([s_ for s_, _ in cols])
+    H = np.array([d for _, d in cols])
+    G, D = step(np.zeros(n_s), 1.0)
+    if not np.all(np.isfinite(Fm)) or np.max(np.abs(np.linalg.eigvals(Fm))) >= 1.0 - 1e-9:
+        return math.inf
+    P = solve_discrete_lyapunov(Fm, np.outer(G, G))
+    h2 = float(H @ P @ H) + D * D
+    return math.sqrt(h2) if math.isfinite(h2) and h2 >= 0 else math.inf
 
 
 def level_constants(cfg, form_num: np.ndarray, sigma_gain: float) -> list[tuple[float, float, float]]:
@@ -97,7 +100,10 @@ def level_constants(cfg, form_num: np.ndarray, sigma_gain: float) -> list[tuple[
     for factor, tau in LEVELS:
         eta = min(1.0, cfg.eta * factor)
         a = filter_coefficient(tau, cfg.T)
-        S = noise_gain(m, eta, tuple(float(v) for v in cfg.L), cfg.observer_substeps, cfg.T,
-                       tuple(float(v) for v in form_num[:m]), sigma_gain, a)
+        try:
+            S = noise_gain(m, eta, tuple(float(v) for v in cfg.L), cfg.observer_substeps, cfg.T,
+                           tuple(float(v) for v in form_num[:m]), sigma_gain, a)
+        except (ConfigError, ArithmeticError, ValueError, np.linalg.LinAlgError):
+            S = math.inf            # a level this configuration cannot use
         out.append((eta, a, S))
     return out

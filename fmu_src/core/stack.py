@@ -225,14 +225,17 @@ class Controller:
                                      cfg.excitation_n, cfg.excitation_seed, cfg.bias_amplitude,
                                      cfg.bias_period, cfg.excitation_taper)
         self.adaptive = None
-        # the gain probe and its hold take 1-2 s; a shorter excitation keeps the fixed one
-        if cfg.commissioning == "adaptive" and self.n_excite * cfg.T >= ADAPTIVE_MIN_TIME:
+        if cfg.commissioning == "adaptive":
             self.adaptive = AdaptiveExcitation(
                 cfg.T, self.n_excite, cfg.y_max, cfg.probe_y, cfg.probe_u0, cfg.probe_doubling,
                 cfg.probe_u_max, cfg.probe_hold, cfg.bias_angle, cfg.excitation_rms_ratio,
                 cfg.excitation_omega_min, cfg.excitation_omega_max, cfg.excitation_n,
                 cfg.excitation_seed, cfg.excitation_taper, cfg.guard, cfg.guard_factor,
                 cfg.guard_interval, cfg.guard_lookahead, cfg.guard_recover)
+            # the gain probe and its hold take 1-2 s: a shorter excitation keeps the fixed one
+            # (the parameters are checked all the same)
+            if self.n_comm == 0 or self.n_excite * cfg.T < ADAPTIVE_MIN_TIME:
+                self.adaptive = None
         self.active = []
         for mdl in self.models:
             if cfg.track_adapt == "constants":
@@ -556,7 +559,6 @@ class Controller:
         for j in range(j0, f):
             u_j = float(s.hist[(j - 1) % h][-1])
             self._advance_observer(s, s.y_prev, u_j, F, grad_F1, open_loop=True)
-        s.missing = f - j0
 
     def _sensor_check(self, s: ControllerState, y: float, yd: float, missing: bool) -> None:
         """``sensor_ok`` after the sample: 0 for a missing or stuck measurement."""

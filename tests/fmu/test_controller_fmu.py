@@ -401,13 +401,15 @@ def test_invalid_tunable_and_fixed_changes_mid_run_are_discarded(instantiate):
 
 
 def test_fmpy_simulate_command_runs_the_controller_standalone(controller_fmu, tmp_path, fmpy_cmd, run):
-    """`fmpy simulate NeuroFuzzyController.fmu --output-interval 0.01` with y held at 0: the FMU
-    starts at its default start time (-10 s, commissioning), then starts tracking y_d with a finite
-    u. (A y that stays constant while y_d moves is a stuck sensor: flagged after 0.05 s, bridged on
-    the model for max_missing samples, then refused -- so this stops before that.)"""
+    """`fmpy simulate NeuroFuzzyController.fmu --output-interval 0.01` with y held at 0 and the
+    fixed commissioning excitation (the adaptive one measures that nothing moves, see below): the
+    FMU starts at its default start time (-10 s, commissioning), then starts tracking y_d with a
+    finite u. (A y that stays constant while y_d moves is a stuck sensor: flagged after 0.05 s,
+    bridged on the model for max_missing samples, then refused -- so this stops before that.)"""
     out = tmp_path / "out.csv"
     result = run([*fmpy_cmd, "simulate", str(controller_fmu), "--output-interval", "0.01",
-                  "--stop-time", "0.3", "--output-file", str(out)])
+                  "--stop-time", "0.3", "--output-file", str(out),
+                  "--start-values", "commissioning", "fixed"])
     assert result.returncode == 0, result.stdout + result.stderr
     rows = np.genfromtxt(out, delimiter=",", names=True)
     assert rows["time"][0] == pytest.approx(-10.0)
@@ -419,6 +421,23 @@ def test_fmpy_simulate_command_runs_the_controller_standalone(controller_fmu, tm
     assert np.all(rows["phase"][rows["time"] < 1e-9] == 0)
     assert rows["y_d"][-1] > 0.001                             # the reference has started
     assert rows["sensor_ok"][-1] == 0.0                        # and y = 0 is flagged as stuck
+
+
+def test_adaptive_commissioning_stops_when_nothing_moves(instantiate):
+    """Default (adaptive) commissioning with y held at 0: the gain probe raises its torque to
+    probe_u_max, measures no motion and stops the run with a message saying so (a discarded
+    step; the state before it is kept)."""
+    inst = instantiate("controller")
+    init(inst, {}, start_time=-10.0)
+    k = 0
+    with pytest.raises(FMICallException) as info:
+        for k in range(1000):
+            inst.set(y=0.0)
+            inst.fmu.doStep(-10.0 + k * T, T)
+    assert info.value.status == FMI2_DISCARD
+    assert 100 < k < 800                                   # during the probe, not at once
+    message = inst.messages(FMI2_ERROR)
+    assert "moved 0 rad only" in message and "probe_u_max" in message, message
 
 
 def test_missing_sample_is_bridged_flagged_and_limited(instantiate):
