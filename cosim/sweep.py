@@ -143,7 +143,7 @@ STUDY_DIR = Path(__file__).resolve().parent / "studies"
 STATUSES = ("ok", "diverged", "error", "timeout", "crashed")
 ENGINES = ("fmpy", "libcosim")
 DEFAULT_TIMEOUT = 3600.0
-SUMMARISED = ("rms_e", "max_abs_e", "max_abs_u", "chatter_rms_du")
+SUMMARISED = ("rms_e", "max_abs_e", "max_abs_u", "chatter_rms_du", "max_abs_y")
 PERCENTILES = (5, 25, 50, 75, 95)
 _SEED_MAX = 2**31 - 1
 
@@ -762,7 +762,7 @@ def aggregate(study: Study, runs: Sequence[RunSpec], records: Mapping[str, Mappi
     return out
 
 
-_FIXED_COLS = ("run_id", "index", "sample", "controller")
+_FIXED_COLS = ("run_id", "index", "sample")
 _STATUS_COLS = ("status", "message", "failed_instance", "steps_completed", "steps",
                 "wall_time_s", "cpu_time_s", "worker")
 
@@ -771,7 +771,7 @@ def table(study: Study, runs: Sequence[RunSpec], records: Mapping[str, Mapping],
           nominal: Mapping[str, float]) -> tuple[list[str], list[list[Any]]]:
     """``runs.csv`` as a header and rows, finished runs only, in study order (pure)."""
     rel = set(study.relative)
-    cols = list(_FIXED_COLS) + [c for n in study.varied
+    cols = list(_FIXED_COLS) + (["controller"] if study.anchor else []) + [c for n in study.varied
                                 for c in ((n, f"{n}/nominal") if n in rel else (n,))]
     cols += list(_STATUS_COLS)
     mcols: list[str] = []
@@ -785,7 +785,7 @@ def table(study: Study, runs: Sequence[RunSpec], records: Mapping[str, Mapping],
         if rec is None:
             continue
         vals = r.value_map
-        row: list[Any] = [r.run_id, r.index, r.sample, r.controller]
+        row: list[Any] = [r.run_id, r.index, r.sample] + ([r.controller] if study.anchor else [])
         for n in study.varied:
             row.append(vals[n])
             if n in rel:
@@ -1063,14 +1063,16 @@ def execute_run(task: RunTask, work_dir: Path | None = None) -> dict[str, Any]:
         deadline = _Deadline(task.timeout)
         outcome, summary = run(plan, work_dir, engine=task.engine, progress=deadline)
         metrics = summary.get("metrics") or {}
+        y_stats = _y_stats(work_dir, task.scenario)
         status, message = classify(outcome.status, outcome.message, deadline.fired, metrics,
-                                   _y_stats(work_dir, task.scenario), task.divergence)
+                                   y_stats, task.divergence)
         if status == "timeout":
             message = (f"no result within {task.timeout:g} s (stopped after "
                        f"{outcome.steps_completed} of {task.scenario.n_steps} steps)")
         rec.update(status=status, message=message, failed_instance=outcome.failed_instance,
                    steps_completed=outcome.steps_completed,
                    metrics={**flatten_metrics(metrics),
+                            "max_abs_y": (y_stats or {}).get("max_abs_y"),   # whole run
                             "real_time_factor": summary.get("real_time_factor")},
                    summary=summary)
     except Exception as exc:  # setup failures (bind, unwritable temp dir ...) are the run's

@@ -145,7 +145,7 @@ class AdaptiveExcitation:
         self.n_min_excite = int(round(1.0 / T))          # at least 1 s of excitation
         self.lookahead = lookahead
         self.settle_rate = 0.1                           # [rad/s] the hold ends below it
-        self.recover = math.exp(T / recover) if recover > 0 else 1.0
+        self.recover = math.exp(min(T / recover, 50.0)) if recover > 0 else 1.0
 
     @staticmethod
     def initial() -> np.ndarray:
@@ -196,7 +196,7 @@ class AdaptiveExcitation:
             c[C_STAGE] = STAGE_SETTLE
             return 0.0
         if stage == STAGE_PROBE:
-            u = min(self.probe_u0 * math.exp(self.probe_rate * k * T), self.probe_u_max)
+            u = min(self.probe_u0 * math.exp(min(self.probe_rate * k * T, 700.0)), self.probe_u_max)
             ahead = self.lookahead * ydot if math.isfinite(ydot) else 0.0
             moved = max(abs(y - c[C_Y0]), abs(y + ahead - c[C_Y0])) >= self.probe_y
             if moved or u >= self.probe_u_max:

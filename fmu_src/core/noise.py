@@ -25,7 +25,7 @@ import math
 import numpy as np
 from scipy.linalg import solve_discrete_lyapunov
 
-from .errors import ConfigError
+from .errors import ConfigError, ControllerError
 from .observer import Observer
 
 __all__ = ["LEVELS", "noise_gain", "level_constants"]
@@ -103,7 +103,8 @@ def level_constants(cfg, form_num: np.ndarray, sigma_gain: float) -> list[tuple[
         try:
             S = noise_gain(m, eta, tuple(float(v) for v in cfg.L), cfg.observer_substeps, cfg.T,
                            tuple(float(v) for v in form_num[:m]), sigma_gain, a)
-        except (ConfigError, ArithmeticError, ValueError, np.linalg.LinAlgError):
+        except (ConfigError, ControllerError, ArithmeticError, ValueError,
+                np.linalg.LinAlgError):
             S = math.inf            # a level this configuration cannot use
         out.append((eta, a, S))
     return out

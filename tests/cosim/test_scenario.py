@@ -81,7 +81,7 @@ def test_time_grid_from_step_count():
     ("stop_time = 1.0\n[start.plant]\nm_p = [1.0]", "must be a number, boolean or string"),
     ("stop_time = 1.0\n[[events]]\ntime = 0.0\nset = { 'plant.m_p' = 4.0 }",
      "is not after start_time"),
-    ("stop_time = 1.0\n[[events]]\ntime = 0.5", "needs both 'time' and 'set'"),
+    ("stop_time = 1.0\n[[events]]\ntime = 0.5", "needs 'time' and one of 'set'"),
     ("stop_time = 1.0\n[[events]]\ntime = 0.5\nset = { 'plant.m_p' = 4.0 }\nwhen = 1",
      "unknown key 'when' in events[0]"),
     ("stop_time = 1.0\n[record]\nvariables = []", "non-empty array"),
@@ -233,3 +233,22 @@ def test_source_without_inputs_steps_after_its_consumer(standins, write_scenario
     assert plan.order == ("plant", "src")
     # without a record section: every output, bare names where unique
     assert plan.columns == ["src.y", "n", "plant.y", "t_last"]
+
+
+
+def test_relative_events_scale_the_start_value(standins, write_scenario):
+    """``scale = {...}`` sets a variable to a factor of its start value: the scenario's [start]
+    value, else the model's own start value."""
+    from conftest import LOOP
+
+    text = LOOP.format(t0=0.0, t1=1.0, h=0.1, K=2.0) + (
+        "\n[[events]]\ntime = 0.5\nscale = { \"controller.K\" = 3.0 }\n"
+        "\n[[events]]\ntime = 0.7\nscale = { \"controller.K\" = 0.5, \"controller.r\" = 4.0 }\n")
+    sc = load_scenario(write_scenario(text, standins))
+    assert [(e.time, e.value, e.relative) for e in sc.events][:1] == [(0.5, 3.0, True)]
+    plan = bind(sc)
+    assert [(ev.target.name, ev.value) for ev in plan.events] == [("K", 6.0), ("K", 1.0),
+                                                                  ("r", 4.0)]
+    bad = text.replace('scale = { "controller.K" = 3.0 }', 'scale = { "controller.K" = "x" }')
+    with pytest.raises(ScenarioError, match="must be a number"):
+        load_scenario(write_scenario(bad, standins, name="bad.toml"))

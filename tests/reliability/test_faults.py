@@ -28,16 +28,21 @@ def _run(project_root, tmp_path, name):
     return outcome, r, t[tr], (r["y"] - r["y_d"])[tr], r["u"][tr]
 
 
-@pytest.mark.parametrize("name,rms_max,u_max", [
-    ("noise-1e-4", 0.006, 15.0),          # nominal 0.0046: unchanged tracking, u chatters more
-    ("quantization-4096", 0.006, 30.0),
-    ("noise-1e-3", 0.008, 80.0),          # degrades: chatter ~19 N.m RMS (docs/reliability.md)
+@pytest.mark.parametrize("name,rms_max,u_max,du_max", [
+    # the noise measured while commissioning sets the smoothing (du_noise = 0.4 N.m,
+    # fmu_src/core/noise.py): RMS du 1.95 -> 0.36 N.m at 1e-4 rad for RMS e 0.0046 -> 0.0062, and
+    # 19 -> about 5 N.m at 1e-3 rad for RMS e 0.0056 -> 0.0104 (docs/design.md, the trade-off)
+    ("noise-1e-4", 0.0075, 15.0, 0.5),
+    ("quantization-4096", 0.006, 30.0, 2.0),
+    ("noise-1e-3", 0.013, 60.0, 8.0),
 ])
-def test_measurement_noise_and_quantisation(project_root, tmp_path, name, rms_max, u_max):
+def test_measurement_noise_and_quantisation(project_root, tmp_path, name, rms_max, u_max,
+                                            du_max):
     outcome, r, t, e, u = _run(project_root, tmp_path, name)
     assert outcome.status == "ok", outcome.message
     assert not np.array_equal(r["y_meas"], r["y"])       # the fault really was applied
     assert metrics.rms(e) <= rms_max and metrics.max_abs(u) <= u_max
+    assert metrics.chatter(u) <= du_max
     for rec in metrics.recovery_times(t, e, [15.0, 25.0]):
         assert rec is not None and rec <= 1.0
 
@@ -61,6 +66,9 @@ def test_stuck_sensor_is_detected_flagged_and_survived(project_root, tmp_path):
     assert 10.2 <= flagged.min() <= 10.3 and flagged.max() < 10.75
     after = t >= 12.0
     assert metrics.rms(e[after]) <= 0.006                   # tracks again after the fault
+    # the samples taken before the flag are undone and re-acquisition shifts the estimate onto
+    # the measurement: no spike (2700 N.m when the jump went through the high-gain injection)
+    assert metrics.max_abs(u) <= 20.0
 
 
 def test_actuator_saturation_with_anti_windup(project_root, tmp_path):

@@ -311,6 +311,9 @@ def valid_set(draw) -> dict:
     if {"K0", "K_min", "K_max"} & set(out):
         a, b, c = sorted(draw(st.lists(finite(-1e3, 1e3), min_size=3, max_size=3)))
         out.update(K_min=a, K0=b, K_max=c)
+    if {"y_max", "probe_y"} & set(out):
+        ym = draw(st.floats(0.05, 100.0))
+        out.update(y_max=ym, probe_y=draw(st.floats(0.001 * ym, 0.99 * ym)))
     if {"excitation_omega_min", "excitation_omega_max"} & set(out):
         lo = draw(st.floats(1e-2, 100.0))
         out.update(excitation_omega_min=lo, excitation_omega_max=lo + draw(st.floats(0.0, 100.0)))

@@ -45,7 +45,8 @@ def test_study_on_two_workers_equals_the_serial_runs(cluster, payload_scenario, 
     for rec in recs:
         outcome, summary = serial(payload_scenario, STOP, rec["values"], tmp_path / rec["run_id"])
         assert outcome.status == "ok" and rec["status"] == "ok", rec["message"]
-        parallel = {k: v for k, v in rec["metrics"].items() if k != "real_time_factor"}
+        parallel = {k: v for k, v in rec["metrics"].items()
+                    if k not in ("real_time_factor", "max_abs_y")}      # (not in summary.json)
         assert parallel == flatten_metrics(summary["metrics"]), rec["values"]  # identical
         assert rec["steps_completed"] == summary["steps_completed"] == 205
         # the worker ran its own copy of the FMU bytes, not the client's file
@@ -92,7 +93,8 @@ def test_noise_seeds_on_two_workers_equal_the_serial_runs(cluster, payload_scena
         scn = tmp_path / f"noise-{seed}.toml"  # the same noise, written into a scenario
         scn.write_text(payload_scenario.read_text() + NOISE + f"seed = {seed}\n")
         _, summary = serial(scn, STOP, {}, tmp_path / f"serial-{seed}")
-        parallel = {k: v for k, v in rec["metrics"].items() if k != "real_time_factor"}
+        parallel = {k: v for k, v in rec["metrics"].items()
+                    if k not in ("real_time_factor", "max_abs_y")}      # (not in summary.json)
         assert parallel == flatten_metrics(summary["metrics"])
     assert recs[0]["metrics"]["rms_e"] != recs[1]["metrics"]["rms_e"]
 
@@ -105,6 +107,7 @@ def test_failing_runs_are_recorded_and_the_others_finish(cluster, payload_scenar
         [grid]
         "plant.m_p" = [-1.0, 1.0]                 # -1 kg: the plant FMU refuses to initialise
         "controller.c[4]" = [20.0, 1e5]           # c4 = 1e5: the loop blows up at about 0.18 s
+                                                  # (the controller stops it: u ran away)
         """, scn=payload_scenario)
     out = tmp_path / "study"
     agg = run_study(load_study(st), out, scheduler=cluster, progress=False)
@@ -116,17 +119,17 @@ def test_failing_runs_are_recorded_and_the_others_finish(cluster, payload_scenar
     _, summary = serial(payload_scenario, 0.3, ok["values"], tmp_path / "serial")
     assert ok["metrics"]["rms_e"] == summary["metrics"]["rms_e"]
     div = recs[(1.0, 1e5)]
-    assert div["status"] == "diverged" and div["failed_instance"] == "controller"
-    assert "max |y - y_d|" in div["message"] and "fmi2DoStep returned discard" in div["message"]
+    assert div["status"] == "error" and div["failed_instance"] == "controller"
+    assert "ran away" in div["message"] and "fmi2DoStep returned discard" in div["message"]
     assert 0 < div["steps_completed"] < 230
     for c4 in (20.0, 1e5):
         err = recs[(-1.0, c4)]
         assert err["status"] == "error" and err["failed_instance"] == "plant"
         assert "fmi2ExitInitializationMode" in err["message"] and err["steps_completed"] == 0
-    assert agg["status_counts"] == {"ok": 1, "diverged": 1, "error": 2, "timeout": 0,
+    assert agg["status_counts"] == {"ok": 1, "diverged": 0, "error": 3, "timeout": 0,
                                     "crashed": 0}
-    assert {f["status"] for f in agg["failures"]} == {"diverged", "error"}
-    assert "diverged" in (out / "runs.csv").read_text()
+    assert {f["status"] for f in agg["failures"]} == {"error"}
+    assert "ran away" in (out / "runs.csv").read_text()
 
 
 def test_timeouts_soft_and_stuck(cluster, sleeper_fmu, write_study, tmp_path):

@@ -1,0 +1,78 @@
+"""The family studies (cosim/studies/envelope*.toml), short: the shipped study's first samples on
+the session's LocalCluster (two workers), with the exact-model anchor, from freshly built FMUs.
+
+The full studies (200 and 100 samples) run with ``make envelope``; their output is committed under
+benchmarks/ (docs/design.md quotes it). The bounds below are what the default configuration
+measures on these samples with a margin (a regression guard), not the issue's targets, which the
+full studies report against.
+"""
+from __future__ import annotations
+
+import json
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from cosim.sweep import STUDY_DIR, parse_study, run_study
+
+pytestmark = pytest.mark.slow
+SAMPLES = 12
+
+
+@pytest.fixture(scope="module")
+def family_root(tmp_path_factory) -> Path:
+    """A project root whose dist/ holds the plant, controller and exact-model FMUs."""
+    from cosim.build import build_fmu
+
+    root = tmp_path_factory.mktemp("family_project")
+    for name in ("plant", "controller", "exact"):
+        build_fmu(name, root / "dist")
+    return root
+
+
+def _short(name: str, tmp_path: Path):
+    data = tomllib.loads((STUDY_DIR / f"{name}.toml").read_text(encoding="utf-8"))
+    data["random"]["samples"] = SAMPLES
+    return parse_study(data, name=f"{name}-short", source=STUDY_DIR / f"{name}.toml")
+
+
+def _run(name, family_root, cluster, tmp_path):
+    study = _short(name, tmp_path)
+    agg = run_study(study, tmp_path / name, root=family_root, scheduler=cluster, progress=False,
+                    figures=False)
+    assert agg["complete"]
+    saved = json.loads((tmp_path / name / "study.json").read_text())
+    assert saved["success_rate"] == agg["success_rate"]
+    return agg
+
+
+def _commissioning_within_bound(agg):
+    """No run, adaptive or anchor, took the link beyond the commissioning bound (y_max = 1.6 rad
+    with the reference's +-1.25 rad afterwards): never over the top."""
+    for part in (agg, agg["anchor"]):
+        assert part["metrics"]["max_abs_y"]["max"] <= 1.6
+    assert not [f for f in agg["failures"] if "max |y|" in (f["message"] or "")]
+
+
+def test_envelope_short(family_root, cluster, tmp_path):
+    agg = _run("envelope", family_root, cluster, tmp_path)
+    assert agg["runs"] == SAMPLES and agg["anchor"]["runs"] == SAMPLES
+    assert agg["success_rate"] >= 11 / 12
+    assert agg["anchor"]["success_rate"] >= 11 / 12
+    m = agg["metrics"]
+    assert m["rms_e"]["p50"] <= 0.01 and m["rms_e"]["max"] <= 0.05
+    assert m["chatter_rms_du"]["p50"] <= 2.0 and m["max_abs_u"]["p95"] <= 40.0
+    ratio = agg["anchor"]["ratio"]["rms_e"]["p95"]
+    assert ratio is not None and 0.3 <= ratio <= 6.0
+    _commissioning_within_bound(agg)
+
+
+def test_envelope_payload_short(family_root, cluster, tmp_path):
+    agg = _run("envelope-payload", family_root, cluster, tmp_path)
+    assert agg["success_rate"] >= 10 / 12
+    m = agg["metrics"]
+    assert m["rms_e"]["p50"] <= 0.02
+    for t in ("recovery_15s", "recovery_25s"):     # back within 0.05 rad after each change
+        assert m[t]["n"] >= 8 and m[t]["p50"] <= 1.0
+    _commissioning_within_bound(agg)
