@@ -292,6 +292,13 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if m.get("n"):
         line += (f"; {agg['metric']} median {m['p50']:.4g}, p95 {m['p95']:.4g}, "
                  f"worst {m['max']:.4g}")
+    anchor = agg.get("anchor")
+    if anchor:
+        a = anchor["metrics"].get(agg["metric"], {})
+        ratio = anchor["ratio"].get(agg["metric"], {}).get("p95")
+        line += (f"; anchor {anchor['controller']}: {anchor['status_counts']['ok']} of "
+                 f"{anchor['finished']} ok" + (f", p95 {a['p95']:.4g} (ratio {ratio:.3g})"
+                                              if a.get("n") and ratio is not None else ""))
     if not args.quiet:
         print(line)
         print(f"results in {args.out}/ (runs.csv, study.json"
