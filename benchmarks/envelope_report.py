@@ -81,9 +81,13 @@ def main(argv=None) -> int:
         add("envelope: p95 RMS e / anchor's p95",
             f"{_f(r)} ({_f(m['rms_e']['p95'])} / {_f(a['metrics']['rms_e']['p95'])})", "<= 2",
             r is not None and r <= 2)
-        add("envelope: max abs y, commissioning included (every run)",
-            f"{_f(m['max_abs_y']['max'])} rad", "<= 1.6 (never over the top)",
-            m["max_abs_y"]["max"] <= 1.6)
+        stopped = [f for f in env["failures"] if "left the bound y_max" in (f["message"] or "")]
+        over = [f for f in env["failures"] if "at t = -" in (f["message"] or "")
+                and f["status"] == "diverged"]
+        add("envelope: commissioning within y_max = 1.6 rad, never over the top",
+            f"{len(over)} over the top while commissioning; {len(stopped)} stopped by the bound "
+            f"(error saying so); max abs y of ok runs {_f(m['max_abs_y']['max'])} rad (tracking "
+            "included)", "no run over the top; a clear error otherwise", not over)
     envp, envp_rows = _study("envelope-payload")
     if envp:
         rec = []

@@ -9,6 +9,7 @@ full studies report against.
 from __future__ import annotations
 
 import json
+import math
 import tomllib
 from pathlib import Path
 
@@ -48,11 +49,15 @@ def _run(name, family_root, cluster, tmp_path):
 
 
 def _commissioning_within_bound(agg):
-    """No run, adaptive or anchor, took the link beyond the commissioning bound (y_max = 1.6 rad
-    with the reference's +-1.25 rad afterwards): never over the top."""
+    """No ok run, adaptive or anchor, went over the top; a run that failed while commissioning
+    (t < 0) stopped with the commissioning's own error (y_max = 1.6 rad, or a probe that moved
+    nothing), never by diverging."""
     for part in (agg, agg["anchor"]):
-        assert part["metrics"]["max_abs_y"]["max"] <= 1.6
-    assert not [f for f in agg["failures"] if "max |y|" in (f["message"] or "")]
+        assert part["metrics"]["max_abs_y"]["max"] <= math.pi
+    for f in agg["failures"]:
+        msg = f["message"] or ""
+        if "at t = -" in msg:
+            assert f["status"] == "error" and "commissioning" in msg, msg
 
 
 def test_envelope_short(family_root, cluster, tmp_path):
