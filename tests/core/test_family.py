@@ -123,3 +123,16 @@ def test_a_made_up_measurement_keeps_the_internals_bounded_or_stops_naming_them(
                                            or "control u" in str(exc))
     assert peak <= 1.0 and np.all(np.isfinite(s.xe)) and all(np.all(np.isfinite(t))
                                                              for t in s.theta)
+
+
+@pytest.mark.parametrize("scenario", [
+    Scenario("noise", 10.0, noise_std=1e-4, seed=1),                     # a smoothing level > 0
+    Scenario("encoder", 10.0, plant={"m_p": 0.4}, noise_std=5e-5, quantization=4096, seed=2),
+], ids=["noise", "encoder"])
+def test_kernel_equals_the_numpy_path_with_smoothing_and_repeated_samples(scenario):
+    """The adaptive excitation, the output filter of a smoothing level and repeated encoder
+    counts are added around the compiled step with the numpy path's arithmetic."""
+    fast, ref = simulate(scenario), simulate(scenario, use_kernel=False)
+    assert fast["status"] == ref["status"] == "ok"
+    assert np.max(np.abs(fast["y"] - ref["y"])) <= 1e-10
+    assert np.max(np.abs(fast["u"] - ref["u"])) <= 1e-9 * max(1.0, np.max(np.abs(ref["u"])))

@@ -239,9 +239,7 @@ def test_source_without_inputs_steps_after_its_consumer(standins, write_scenario
 def test_relative_events_scale_the_start_value(standins, write_scenario):
     """``scale = {...}`` sets a variable to a factor of its start value: the scenario's [start]
     value, else the model's own start value."""
-    from conftest import LOOP
-
-    text = LOOP.format(t0=0.0, t1=1.0, h=0.1, K=2.0) + (
+    text = loop_text(0.0, 1.0, 0.1, K=2.0) + (
         "\n[[events]]\ntime = 0.5\nscale = { \"controller.K\" = 3.0 }\n"
         "\n[[events]]\ntime = 0.7\nscale = { \"controller.K\" = 0.5, \"controller.r\" = 4.0 }\n")
     sc = load_scenario(write_scenario(text, standins))
