@@ -102,6 +102,8 @@ class ControllerConfig:
     change_restart_time: float = 1.0     # restart with filter-transient terms this long [s]
     change_P0: float = 1.0e3             # initial covariance of a restart (and transient terms)
     change_fallback: bool = True         # restart from the estimate at the start of tracking
+    extrapolate_rules: bool = False      # at the start of tracking, rules the commissioning did
+    #                                      not inform take their neighbours' consequents
     # observer (12)
     eta: float = 0.01
     L: tuple[float, ...] = (5.0, 10.0, 10.0, 5.0, 1.0)
@@ -126,6 +128,9 @@ class ControllerConfig:
     cf_omega: float = 200.0
     cf_zeta: float = 1.0
     u_max: float = math.inf              # output limit [N.m]; K_hat holds while u saturates
+    x_bound: float = 20.0                # |x_hat_1| beyond it (and |x_hat_i| beyond it (2/eta)^(i-1),
+    #                                      sigma_hat likewise): the estimates ran away, an error
+    u_bound: float = 1.0e6               # |u| beyond it: the control ran away, an error
     # sensor faults: NaN is a missing sample (held, flagged), +-Inf an invalid one (refused)
     max_missing: int = 50                # consecutive missing samples bridged on the model (0: none)
     stuck_time: float = 0.05             # y frozen this long while y_d moves: sensor flagged stuck [s]
@@ -150,6 +155,27 @@ class ControllerConfig:
     bias_amplitude: float = 0.8
     bias_period: float = 8.0
     excitation_taper: float = 0.5
+    # adaptive commissioning (excitation.AdaptiveExcitation): a gain probe, then an excitation
+    # scaled from the measured static gain; "fixed" uses the amplitudes above as they are (so
+    # does "adaptive" with less than 4 s of excitation, commissioning_time - settle_time)
+    commissioning: str = "fixed"         # "fixed" | "adaptive"
+    y_max: float = 1.6                   # |y| bound of commissioning [rad] (beyond: an error)
+    probe_y: float = 0.3                 # output motion that ends the gain probe [rad]
+    probe_u0: float = 0.05               # first probe torque [N.m]
+    probe_doubling: float = 0.25         # the probe torque doubles every ... [s]
+    probe_u_max: float = 20.0            # largest probe torque [N.m]
+    probe_hold: float = 0.4              # torque held this long to measure the gain [s]
+    bias_angle: float = 1.0              # static deflection of the bias sine's peak [rad]
+    excitation_rms_ratio: float = 0.2    # multisine RMS per N.m of measured gain
+    guard: float = 0.8                   # |y| > guard y_max scales the excitation down ...
+    guard_factor: float = 0.6            # ... by this factor ...
+    guard_interval: float = 0.2          # ... at most once per ... [s]
+    guard_lookahead: float = 0.25        # the guard also tests y + lookahead y' [s]
+    guard_recover: float = 0.0           # below the guard the scale recovers, time constant [s]
+    # noise (noise.py): the RMS change of u per sample that measurement noise may cause; at the
+    # start of tracking the first smoothing level (observer bandwidth, output filter) whose
+    # prediction stays within it is taken (inf: none; needs adaptive commissioning)
+    du_noise: float = math.inf
 
     def __post_init__(self):
         m = self.structure.m
@@ -178,7 +204,13 @@ class ControllerConfig:
         self._check_change_detection()
         check(self.ref_source in ("internal", "external"), "ref_source", self.ref_source,
               "must be 'internal' or 'external'")
+        check(self.commissioning in ("fixed", "adaptive"), "commissioning", self.commissioning,
+              "must be 'fixed' or 'adaptive'")
+        check(self.du_noise > 0, "du_noise", self.du_noise, "must be > 0 [N.m] (inf: off)")
         check(self.u_max > 0, "u_max", self.u_max, "output limit must be > 0 (inf: none)")
+        for name in ("x_bound", "u_bound"):
+            v = getattr(self, name)
+            check(v > 0 and not math.isnan(v), name, v, "must be > 0 (inf: no bound)")
         for name in ("commissioning_time", "settle_time"):
             check(math.isfinite(getattr(self, name)), name, getattr(self, name), "must be finite")
         check(math.isfinite(self.stuck_time) and self.stuck_time > 0, "stuck_time", self.stuck_time,

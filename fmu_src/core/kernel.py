@@ -25,6 +25,7 @@ the kernel checks every count, index and length again and declines.
 from __future__ import annotations
 
 import ctypes
+import math
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -329,8 +330,14 @@ class FastStep:
         N = m + 1
         svf_y, svf_u = (ctrl.svf_y, ctrl.svf_u) if ctrl.C is not None else (None, None)
         z = np.zeros
-        self.excitation = np.array([ctrl.excitation(k * cfg.T) for k in range(ctrl.n_excite)],
-                                   float)
+        # adaptive commissioning: the excitation depends on y; step() sets it (self.adaptive)
+        self.adaptive = ctrl.adaptive
+        self.u_max, self.n_comm = cfg.u_max, ctrl.n_comm
+        lvl = next((j for j, k in enumerate(getattr(ctrl, "kernels", [km])) if k is km), 0)
+        self.a_filter = ctrl.levels[lvl][1] if hasattr(ctrl, "levels") else 0.0
+        self.excitation = (np.zeros(ctrl.n_excite) if ctrl.adaptive is not None else
+                           np.array([ctrl.excitation(k * cfg.T) for k in range(ctrl.n_excite)],
+                                    float))
         lib = km.lib
         self.consts = lib.Consts()
         _fill(self.consts, dict(
@@ -433,6 +440,9 @@ class FastStep:
             self._cached, self._state = arrs, table
             self._t_addr = ctypes.addressof(table)
             self._pd = arrs[2].shape[0]
+        adaptive = self.adaptive is not None and state.phase == 0 and 0 < state.k < self.n_comm
+        if adaptive:                           # its errors first (they depend on comm, k, y only)
+            self.adaptive(state.comm.copy(), state.k, y)
         sc = self.sc
         sc[0], sc[1], sc[2], sc[3] = state.k, state.y_prev, state.u, state.id_level
         sc[4], sc[5], sc[6], sc[7] = state.id_quiet, state.k_change, state.phase, self._pd
@@ -440,6 +450,12 @@ class FastStep:
                     self._n_prof):
             return None
         u = float(sc[2])
+        if state.phase == 1 and self.a_filter > 0.0:
+            u = self.a_filter * state.u + (1.0 - self.a_filter) * u   # output filter (noise.py)
+        if adaptive:                           # the excitation, from the observer's new estimate
+            u = self.adaptive(state.comm, state.k, y, float(state.xe[1]))
+            if math.isfinite(self.u_max):
+                u = min(max(u, -self.u_max), self.u_max)
         state.id_level, state.id_quiet = float(sc[3]), int(sc[4])
         state.u, state.y_prev, state.y_raw = u, y, y
         state.missing = state.frozen = 0

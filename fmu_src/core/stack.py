@@ -28,10 +28,11 @@ import numpy as np
 from .backstepping import Backstepping, BacksteppingGains
 from .configs import T_REF, ControllerConfig
 from .errors import ConfigError, ControllerError, check
-from .excitation import Excitation
+from .excitation import AdaptiveExcitation, Excitation
 from .identifier import (ChangeDetector, EquationModel, chain_map, equation_models,
                          filter_transient_basis)
 from .kernel import FastStep, KernelModel
+from .noise import level_constants
 from .kernel import load as load_kernel
 from .observer import Observer
 from .reference import Reference
@@ -42,6 +43,7 @@ from .structure import Known
 __all__ = ["Controller", "ControllerState"]
 
 PHASE_COMMISSIONING, PHASE_TRACKING = 0, 1
+ADAPTIVE_MIN_TIME = 4.0   # [s] of excitation below which adaptive commissioning is the fixed one
 
 
 @dataclass
@@ -76,6 +78,11 @@ class ControllerState:
     sensor_ok : float       1 when the last sample was a plausible measurement, else 0
     id_quiet : int          samples left without identification after a sensor fault
     y_raw : float           the last measurement as received (a stuck sensor repeats it)
+    comm : ndarray          adaptive commissioning state (excitation.AdaptiveExcitation, C_*)
+    level : int             smoothing level while tracking (noise.LEVELS: observer bandwidth,
+                            output filter), chosen from the noise measured while commissioning
+    hist : ndarray (h, n+1) ring of [x_hat before the sample, u held into it] of the last h
+                            repeated samples (a stuck sensor is undone back to its first one)
     """
 
     k: int
@@ -104,6 +111,9 @@ class ControllerState:
     sensor_ok: float = 1.0
     id_quiet: int = 0
     y_raw: float = math.nan
+    comm: np.ndarray = field(default_factory=AdaptiveExcitation.initial)
+    hist: np.ndarray = field(default_factory=lambda: np.zeros((1, 1)))
+    level: int = 0
 
     def copy(self) -> "ControllerState":
         return ControllerState(
@@ -114,7 +124,8 @@ class ControllerState:
             theta_ref=[t.copy() for t in self.theta_ref], id_level=self.id_level,
             k_change=self.k_change, nu=self.nu.copy(), nu_scale=self.nu_scale,
             missing=self.missing, frozen=self.frozen, freeze_yd=self.freeze_yd,
-            sensor_ok=self.sensor_ok, id_quiet=self.id_quiet, y_raw=self.y_raw)
+            sensor_ok=self.sensor_ok, id_quiet=self.id_quiet, y_raw=self.y_raw,
+            comm=self.comm.copy(), hist=self.hist.copy(), level=self.level)
 
     def to_bytes(self) -> bytes:
         """Serialise (numpy ``.npz``, no pickle)."""
@@ -123,8 +134,9 @@ class ControllerState:
                   "id_level": np.array(self.id_level), "k_change": np.array(self.k_change),
                   "nu_scale": np.array(self.nu_scale),
                   "faults": np.array([self.missing, self.frozen, self.freeze_yd, self.sensor_ok,
-                                      self.id_quiet, self.y_raw], dtype=float)}
-        for name in ("xe", "wy", "wu", "wr", "K", "mem", "cf", "diag", "xi", "nu"):
+                                      self.id_quiet, self.y_raw], dtype=float),
+                  "level": np.array(self.level)}
+        for name in ("xe", "wy", "wu", "wr", "K", "mem", "cf", "diag", "xi", "nu", "comm", "hist"):
             arrays[name] = getattr(self, name)
         for i, (t, p, r) in enumerate(zip(self.theta, self.P, self.theta_ref)):
             arrays[f"theta{i}"], arrays[f"P{i}"], arrays[f"theta_ref{i}"] = t, p, r
@@ -147,7 +159,8 @@ class ControllerState:
                        nu=z["nu"].copy(), nu_scale=float(z["nu_scale"]),
                        missing=int(z["faults"][0]), frozen=int(z["faults"][1]),
                        freeze_yd=float(z["faults"][2]), sensor_ok=float(z["faults"][3]),
-                       id_quiet=int(z["faults"][4]), y_raw=float(z["faults"][5]))
+                       id_quiet=int(z["faults"][4]), y_raw=float(z["faults"][5]),
+                       comm=z["comm"].copy(), hist=z["hist"].copy(), level=int(z["level"]))
         except (ValueError, KeyError, OSError) as exc:
             raise ValueError(f"not a serialised controller state: {exc}") from None
 
@@ -212,6 +225,18 @@ class Controller:
                                      cfg.excitation_omega_min, cfg.excitation_omega_max,
                                      cfg.excitation_n, cfg.excitation_seed, cfg.bias_amplitude,
                                      cfg.bias_period, cfg.excitation_taper)
+        self.adaptive = None
+        if cfg.commissioning == "adaptive":
+            self.adaptive = AdaptiveExcitation(
+                cfg.T, self.n_excite, cfg.y_max, cfg.probe_y, cfg.probe_u0, cfg.probe_doubling,
+                cfg.probe_u_max, cfg.probe_hold, cfg.bias_angle, cfg.excitation_rms_ratio,
+                cfg.excitation_omega_min, cfg.excitation_omega_max, cfg.excitation_n,
+                cfg.excitation_seed, cfg.excitation_taper, cfg.guard, cfg.guard_factor,
+                cfg.guard_interval, cfg.guard_lookahead, cfg.guard_recover)
+            # the gain probe and its hold take 1-2 s: a shorter excitation keeps the fixed one
+            # (the parameters are checked all the same)
+            if self.n_comm == 0 or self.n_excite * cfg.T < ADAPTIVE_MIN_TIME:
+                self.adaptive = None
         self.active = []
         for mdl in self.models:
             if cfg.track_adapt == "constants":
@@ -229,7 +254,25 @@ class Controller:
             self.kernel = KernelModel(lib, s, self.models[0], self.observer.gain,
                                       self.observer.jac_inv)
         self._change_detection_setup()
+        # repeated samples remembered (to undo a stuck sensor's samples before it was flagged)
+        self.n_hist = int(math.ceil(cfg.stuck_time / cfg.T - 1e-9)) + 2
+        # smoothing levels (noise.py): observer bandwidth and output filter, chosen at the start
+        # of tracking from the noise measured while commissioning; level 0 is the design itself
+        self.levels = [(cfg.eta, 0.0, math.nan)]
+        if (math.isfinite(cfg.du_noise) and self.adaptive is not None and cfg.extended
+                and self.backstepping.analytic and jac is not None):
+            self.levels = level_constants(cfg, self.backstepping.form_num, self.sigma_gain,
+                                          ps.observer_substeps)
+        self.observers = [self.observer] + [
+            Observer(m, eta, cfg.L, cfg.extended, ps.observer_substeps, jac,
+                     as_printed=cfg.as_printed) for eta, _, _ in self.levels[1:]]
+        self.kernels = [self.kernel] + [None] * (len(self.levels) - 1)
+        n_obs = self.observer.n
+        self._x_bounds = cfg.x_bound * (2.0 / cfg.eta) ** np.minimum(np.arange(n_obs), m)
+        self._x_names = [f"x_hat[{i + 1}]" for i in range(m)] + (["sigma_hat"] if cfg.extended
+                                                                  else [])
         self.fast = FastStep(self, self.kernel) if FastStep.applies(self) else None
+        self.fasts = [self.fast] + [None] * (len(self.levels) - 1)
         self._all_outputs = None               # (names, reader) of outputs(), made on first use
         # diag layout: y_d | z (m) | x_d (m) | f_hat (m) | g_hat (m)
         self._diag_len = 1 + 4 * m
@@ -253,7 +296,7 @@ class Controller:
             y_prev=0.0, u=0.0, phase=PHASE_TRACKING if tracking_from_start else PHASE_COMMISSIONING,
             diag=np.zeros(self._diag_len), xi=np.zeros(m),
             theta_ref=[mdl.theta0.copy() for mdl in self.models], id_level=math.nan, k_change=-1,
-            nu=np.zeros(n_svf), nu_scale=1.0)
+            nu=np.zeros(n_svf), nu_scale=1.0, hist=np.zeros((self.n_hist, self.observer.n + 1)))
 
     def time(self, state: ControllerState) -> float:
         """Time of the next sample (tracking time; negative while commissioning)."""
@@ -328,8 +371,23 @@ class Controller:
                 raise ControllerError(
                     f"measurement y missing (NaN) for {state.missing + 1} consecutive samples at "
                     f"tracking time {self.time(state):.4f} s ({self._max_missing_text()})")
-        fast = self.fast
-        if fast is not None and y == y and (y != state.y_raw or after_gap) and state.k > 0:
+        self._check_bounds(state)
+        fast = self.fast if state.level == 0 else self._fast_at(state.level)
+        if fast is not None and y == y and state.k > 0 and state.missing == 0:
+            # A repeated value (an encoder at rest) is an ordinary sample unless it makes the
+            # sensor stuck (_freeze_check): the kernel takes it, the repeat count is kept here.
+            frozen, freeze_yd = 0, state.freeze_yd
+            if y == state.y_raw and not after_gap:   # (after bridged samples: a new start)
+                if state.sensor_ok != 1.0:
+                    frozen = -1
+                else:
+                    yd_prev = float(state.diag[0])
+                    if state.frozen == 0:
+                        freeze_yd = yd_prev
+                    frozen = state.frozen + 1
+                    if (frozen * self.config.T >= self.config.stuck_time
+                            and abs(yd_prev - freeze_yd) > self.config.stuck_motion):
+                        frozen = -1              # stuck: bridged on the numpy path
             t_idx = state.k - self.n_comm
             r = 0.0
             if t_idx > 0:
@@ -337,9 +395,15 @@ class Controller:
                     r = math.nan if y_ref is None else float(y_ref)
                 else:
                     r = self.reference.square(t_idx)
-            if r == r:                           # an invalid reference: the numpy path says why
+            if r == r and frozen >= 0:           # an invalid reference: the numpy path says why
+                row = (state.xe.copy(), state.u) if frozen else None
                 u = fast.step(state, y, r)
                 if u is not None:
+                    if frozen:
+                        state.frozen, state.freeze_yd = frozen, freeze_yd
+                        hrow = state.hist[(frozen - 1) % self.n_hist]
+                        hrow[:-1] = row[0]
+                        hrow[-1] = row[1]
                     return u
         with np.errstate(all="ignore"):         # non-finite results are detected and reported
             if after_gap:
@@ -387,6 +451,8 @@ class Controller:
             self._freeze_check(work, y)
             if work.sensor_ok == 0.0 and work.frozen > 0:
                 missing = True                # a stuck sensor's samples are not measurements
+                if work.missing == 0:
+                    self._undo_frozen(work, F, grad_F1)
                 if work.missing >= self.per_sample.max_missing:
                     raise ControllerError(
                         f"measurement y stuck at {y!r} and bridged for {work.missing} samples at "
@@ -408,6 +474,7 @@ class Controller:
                     self.svf_y.advance(work.wy, work.y_prev, y)
                     self.svf_u.advance(work.wu, u_prev, u_prev)
             else:
+                reacquired = work.missing > 0 and not bridged
                 if not bridged:
                     work.missing = 0
                 if self.C is not None:
@@ -415,7 +482,14 @@ class Controller:
                     self.svf_u.advance(work.wu, u_prev, u_prev)
                     if self._identifying(work) and work.id_quiet == 0 and identify:
                         self._rls_filter(work, y)
-                self._advance_observer(work, y, u_prev, F, grad_F1)
+                if reacquired:
+                    # After a bridge the model's estimate of y is off by what it could not
+                    # predict: shift it onto the measurement instead of feeding the jump to the
+                    # high-gain injection (whose peaking would reach u through 1/eta^4).
+                    self._advance_observer(work, work.y_prev, u_prev, F, grad_F1, open_loop=True)
+                    work.xe[0] = y
+                else:
+                    self._advance_observer(work, y, u_prev, F, grad_F1)
             if work.id_quiet > 0 and not missing and not bridged:
                 work.id_quiet -= 1
             if work.phase == PHASE_TRACKING:
@@ -428,7 +502,10 @@ class Controller:
             self._start_tracking(work)
         x = work.xe[:m]
         if t_idx < 0:
-            u = self.excitation(work.k * T) if work.k < self.n_excite else 0.0
+            if self.adaptive is not None:
+                u = self.adaptive(work.comm, work.k, y, float(work.xe[1]))
+            else:
+                u = self.excitation(work.k * T) if work.k < self.n_excite else 0.0
             out = None
             self._sensor_check(work, y, 0.0, missing)
         else:
@@ -470,6 +547,9 @@ class Controller:
                 work.mem[m] = u
         if math.isfinite(cfg.u_max):
             u = min(max(u, -cfg.u_max), cfg.u_max)
+        a = self.levels[work.level][1]
+        if a > 0.0 and t_idx >= 0:
+            u = a * work.u + (1.0 - a) * u      # output filter of the smoothing level
         if not math.isfinite(u):
             raise ControllerError(f"control u={u!r} at tracking time {t_idx * T:.4f} s is not "
                                   f"finite (x_hat={x!r})")
@@ -484,15 +564,17 @@ class Controller:
                           open_loop: bool = False) -> None:
         cfg, T = self.config, self.config.T
         if self.kernel is not None:
+            km = self.kernel if work.level == 0 else self._kernel_at(work.level)
             theta = work.theta[0] if self._observer_uses_model(work) else self.theta_prior[0]
-            rc = self.kernel.observer_advance(theta, work.xe, work.y_prev, y, u_prev, T,
-                                              self.per_sample.observer_substeps, open_loop)
+            rc = km.observer_advance(theta, work.xe, work.y_prev, y, u_prev, T,
+                                     self.per_sample.observer_substeps, open_loop)
             if rc:
                 raise ControllerError(f"observer state became non-finite: {work.xe!r}"
                                       if rc == 2 else "ANFIS firing strengths vanish "
                                       f"(x_hat={work.xe!r} far outside the premise range)")
         else:
-            self.observer.advance(work.xe, work.y_prev, y, u_prev, T, F, grad_F1, open_loop)
+            self.observers[work.level].advance(work.xe, work.y_prev, y, u_prev, T, F, grad_F1,
+                                               open_loop)
 
     def _max_missing_text(self) -> str:
         cfg = self.config
@@ -518,9 +600,24 @@ class Controller:
         if s.frozen == 0:
             s.freeze_yd = yd
         s.frozen += 1
+        row = s.hist[(s.frozen - 1) % self.n_hist]
+        row[:-1] = s.xe
+        row[-1] = s.u
         if (s.frozen * self.config.T >= self.config.stuck_time
                 and abs(yd - s.freeze_yd) > self.config.stuck_motion):
             s.sensor_ok = 0.0
+
+    def _undo_frozen(self, s: ControllerState, F, grad_F1) -> None:
+        """The sensor was just flagged stuck: the observer took its repeated samples as
+        measurements (a link that stopped dead). Go back to the observer state before the first
+        of them (as far as the ring reaches) and bridge those samples on the model with the
+        controls that were held, as if they had been missing."""
+        f, h = s.frozen, self.n_hist
+        j0 = max(1, f - h + 1)
+        s.xe[:] = s.hist[(j0 - 1) % h][:-1]
+        for j in range(j0, f):
+            u_j = float(s.hist[(j - 1) % h][-1])
+            self._advance_observer(s, s.y_prev, u_j, F, grad_F1, open_loop=True)
 
     def _sensor_check(self, s: ControllerState, y: float, yd: float, missing: bool) -> None:
         """``sensor_ok`` after the sample: 0 for a missing or stuck measurement."""
@@ -549,6 +646,10 @@ class Controller:
             F_prior, _ = self._model(self.theta_prior)
             F_id, _ = self._model(s.theta)
             s.xe[m] -= (F_id(x, u)[m - 1] - F_prior(x, u)[m - 1]) / self.sigma_gain
+        if cfg.extrapolate_rules and cfg.identify and s.P[0].shape[0] == self.models[0].n_params:
+            for mdl, t, P in zip(self.models, s.theta, s.P):
+                mdl.extrapolate_rules(t, P, self.per_sample.P0)
+        s.level = self._smoothing_level(s)
         s.phase = PHASE_TRACKING
         s.xi = s.xe[:m].copy()
         s.theta_ref = [t.copy() for t in s.theta]
@@ -556,6 +657,62 @@ class Controller:
         for j, (mdl, act) in enumerate(zip(self.models, self.active)):
             n = mdl.n_params if act is None else len(act)
             s.P[j] = self.per_sample.track_P0 * np.eye(n)
+
+    def _check_bounds(self, s: ControllerState) -> None:
+        """Refuse to go on from a state whose estimates ran away (bounded internals).
+
+        For a measurement that no plant of the class could produce (a sensor fault, a made-up
+        signal) the controller's own loop -- observer, model, control law -- is not stable:
+        without this its estimates grow without bound. Every estimate has a bound far beyond any
+        plausible motion (``x_bound`` for ``x_hat_1``, times ``2/eta`` per derivative, the same
+        again for ``sigma_hat``; ``u_bound`` for u): the first step from a state beyond one stops
+        with an error naming it (the state is kept as it was).
+        """
+        xe, b = s.xe, self._x_bounds
+        if not (np.all(np.abs(xe) <= b) and abs(s.u) <= self.config.u_bound):
+            names = self._x_names
+            for j in range(len(xe)):
+                if not abs(xe[j]) <= b[j]:
+                    raise ControllerError(
+                        f"the estimate {names[j]}={xe[j]:.4g} ran away (bound {b[j]:.3g}) at "
+                        f"t={self.time(s) - self.config.T:.4f} s: the measurements are not those "
+                        "of a plant the controller can follow (sensor fault, or a plant beyond "
+                        "its class); x_hat=" + np.array2string(xe, precision=4))
+            raise ControllerError(
+                f"the control u={s.u:.4g} ran away (u_bound {self.config.u_bound:g}) at "
+                f"t={self.time(s) - self.config.T:.4f} s: the measurements are not those of a "
+                "plant the controller can follow (sensor fault, or a plant beyond its class)")
+
+    def _smoothing_level(self, s: ControllerState) -> int:
+        """The first level whose predicted noise-induced RMS du is within ``du_noise``
+        (noise.py), from the noise measured while commissioning and the identified input gain."""
+        if len(self.levels) == 1:
+            return 0
+        noise = AdaptiveExcitation.noise_std(s.comm)
+        mdl = self.models[0]
+        g = abs(mdl.g_value(s.xe[:self.m], s.theta[0]))
+        g = max(g, self.config.g_min, 1e-300)
+        for j, (_, _, S) in enumerate(self.levels):
+            if math.isfinite(S) and noise * S / g <= self.config.du_noise:
+                return j
+        finite = [j for j, (_, _, S) in enumerate(self.levels) if math.isfinite(S)]
+        return min(finite, key=lambda j: self.levels[j][2]) if finite else 0
+
+    def _kernel_at(self, level: int):
+        km = self.kernels[level]
+        if km is None:
+            obs = self.observers[level]
+            km = self.kernels[level] = KernelModel(self.kernel.lib, self.config.structure,
+                                                   self.models[0], obs.gain, obs.jac_inv)
+        return km
+
+    def _fast_at(self, level: int):
+        if self.fast is None:
+            return None
+        fast = self.fasts[level]
+        if fast is None:
+            fast = self.fasts[level] = FastStep(self, self._kernel_at(level))
+        return fast
 
     def _advance_identified_system(self, s: ControllerState, u: float, F) -> None:
         """RK4 of the identified system (4), ``xi' = F_hat(xi, u)``, over one sample."""

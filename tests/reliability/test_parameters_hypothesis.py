@@ -218,6 +218,43 @@ RULES: dict[str, Rule] = {
     "excitation_taper": Rule(st.floats(min_value=0.0, max_value=1e3),
                              st.one_of(st.floats(max_value=0.0, exclude_max=True,
                                                  allow_nan=False), NONFINITE)),
+    # adaptive commissioning (fmu_src/core/excitation.py), against the defaults of the others
+    "commissioning": Rule(st.sampled_from(["fixed", "adaptive"]),
+                          text_not_in({"fixed", "adaptive"})),
+    "y_max": Rule(st.floats(min_value=D["probe_y"] * 1.01, max_value=1e3), nonpos()),
+    "probe_y": Rule(st.floats(min_value=1e-3, max_value=D["y_max"] * 0.99),
+                    st.one_of(nonpos(), st.floats(min_value=D["y_max"], allow_infinity=True,
+                                                  allow_nan=False))),
+    "probe_u0": Rule(st.floats(min_value=1e-4, max_value=D["probe_u_max"]), nonpos()),
+    "probe_doubling": Rule(pos(1e-3, 1e3), nonpos()),
+    "probe_u_max": Rule(st.floats(min_value=D["probe_u0"], max_value=1e6),
+                        st.one_of(below(D["probe_u0"]), st.just(INF))),
+    "probe_hold": Rule(st.floats(min_value=0.025, max_value=1e3),    # >= every T drawn
+                       st.one_of(below(T0), st.just(INF))),
+    "bias_angle": Rule(st.floats(min_value=0.0, max_value=1.5),
+                       st.one_of(below(0.0), st.floats(min_value=math.pi / 2,
+                                                       allow_infinity=True, allow_nan=False))),
+    "excitation_rms_ratio": Rule(st.floats(min_value=0.0, max_value=1e3),
+                                 st.one_of(below(0.0), st.just(INF))),
+    "guard": Rule(st.floats(min_value=1e-3, max_value=1.0), outside_unit()),
+    "guard_factor": Rule(st.floats(min_value=1e-3, max_value=1.0), outside_unit()),
+    "guard_interval": Rule(st.floats(min_value=0.0, max_value=1e3),
+                           st.one_of(below(0.0), st.just(INF))),
+    "guard_lookahead": Rule(st.floats(min_value=0.0, max_value=1e3),
+                            st.one_of(below(0.0), st.just(INF))),
+    "guard_recover": Rule(st.floats(min_value=0.0, max_value=1e3),
+                          st.one_of(below(0.0), st.just(INF))),
+    # noise smoothing and bounded internals (fmu_src/core/noise.py, stack.py)
+    "du_noise": Rule(st.one_of(pos(1e-3, 1e3), st.just(INF)),
+                     st.one_of(st.floats(max_value=0.0, allow_infinity=True, allow_nan=False),
+                               st.just(NAN))),
+    "extrapolate_rules": Rule(st.booleans(), None),
+    "x_bound": Rule(st.one_of(pos(1e-3, 1e6), st.just(INF)),
+                    st.one_of(st.floats(max_value=0.0, allow_infinity=True, allow_nan=False),
+                              st.just(NAN))),
+    "u_bound": Rule(st.one_of(pos(1e-3, 1e6), st.just(INF)),
+                    st.one_of(st.floats(max_value=0.0, allow_infinity=True, allow_nan=False),
+                              st.just(NAN))),
     "f4.prior": Rule(finite(-1e8, 1e8), NONFINITE),
     **{f"f4.c[1,{j}]": Rule(finite(-1e3, 1e3), NONFINITE) for j in range(1, 6)},
     **{f"f4.a[1,{j}]": Rule(pos(1e-3, 1e3), nonpos()) for j in range(1, 6)},
@@ -293,6 +330,9 @@ def valid_set(draw) -> dict:
     if {"K0", "K_min", "K_max"} & set(out):
         a, b, c = sorted(draw(st.lists(finite(-1e3, 1e3), min_size=3, max_size=3)))
         out.update(K_min=a, K0=b, K_max=c)
+    if {"y_max", "probe_y"} & set(out):
+        ym = draw(st.floats(0.05, 100.0))
+        out.update(y_max=ym, probe_y=draw(st.floats(0.001 * ym, 0.99 * ym)))
     if {"excitation_omega_min", "excitation_omega_max"} & set(out):
         lo = draw(st.floats(1e-2, 100.0))
         out.update(excitation_omega_min=lo, excitation_omega_max=lo + draw(st.floats(0.0, 100.0)))
