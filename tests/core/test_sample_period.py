@@ -58,8 +58,13 @@ def test_per_sample_parameters_are_rescaled_and_unchanged_at_the_reference_perio
 def test_without_rescaling_the_finer_period_diverges_in_commissioning():
     """Why the rescaling: the same per-sample values at T = 0.001 s forget 10 times faster per
     second and clip P at a 10 times larger gain per second; the identified model runs away and
-    the observer on it diverges within 0.2 s of commissioning."""
-    d = default_config()
+    an observer running on it diverges within 0.2 s of commissioning. Shown with the fixed
+    commissioning whose observer runs on the identified model (the design the rescaling was
+    measured on); the default observer runs on the prior model while commissioning and, there,
+    tracked without the rescaling too (scenario b, 20 s at 1 ms: RMS e 0.00037)."""
+    d = default_config().with_parameters({
+        "commissioning": "fixed", "observer_model_while_commissioning": True,
+        "extrapolate_rules": False, "du_noise": math.inf})
     q = 0.1
     undone = {"T": 0.001, "lam": d.lam ** (1 / q), "track_lam": d.track_lam ** (1 / q),
               "p_min": d.p_min / q, "p_max": d.p_max / q, "P0": d.P0 / q,
