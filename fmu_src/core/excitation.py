@@ -63,8 +63,8 @@ class Excitation:
  C_KGUARD, C_YPEAK, C_BSCALE, C_KBGUARD, C_HPEAK, C_ERROR, C_ERRVAL,
  C_Y1, C_Y2, C_Y3, C_D3SUM, C_D3N, C_QMIN) = range(25)
 COMM_SIZE = 25
-ERR_NONE, ERR_NOT_MOVED, ERR_TOO_SHORT = 0, 1, 2
-STAGE_PROBE, STAGE_HOLD, STAGE_EXCITE, STAGE_SETTLE = 0, 1, 2, 3
+ERR_NONE, ERR_NOT_MOVED, ERR_TOO_SHORT, ERR_NO_SIGNAL = 0, 1, 2, 3
+STAGE_PROBE, STAGE_HOLD, STAGE_EXCITE, STAGE_SETTLE, STAGE_FIXED = 0, 1, 2, 3, 4
 
 
 class AdaptiveExcitation:
@@ -86,6 +86,13 @@ class AdaptiveExcitation:
                 ends at zero at the end of the excitation (one full swing to -B and back)
         settle  u = 0
 
+    A sample of the probe or the hold that the FMU bridges (a communication step of several sample
+    periods: open loop, y interpolated between communication points) is no measurement of the
+    arm's response: commissioning then runs the ``fallback`` (fixed) excitation to its end
+    (stage ``fixed``) instead of concluding anything from it. A measurement that has not changed
+    once since commissioning started, under the probe's largest torque, is a stuck or unconnected
+    sensor, and is said to be one.
+
     ``s(tau)`` is a guard: each time ``|y|``, or its value ``lookahead`` seconds ahead at the
     observer's estimate of its rate, exceeds ``guard`` y_max (at most every ``guard_interval``),
     the excitation's scale is multiplied by ``guard_factor``; below it the scale recovers
@@ -103,7 +110,7 @@ class AdaptiveExcitation:
                  probe_doubling: float, probe_u_max: float, probe_hold: float, bias_angle: float,
                  rms_ratio: float, omega_min: float, omega_max: float, n: int, seed: int,
                  taper: float, guard: float, guard_factor: float, guard_interval: float,
-                 lookahead: float, recover: float):
+                 lookahead: float, recover: float, fallback: Excitation):
         check(math.isfinite(y_max) and y_max > 0, "y_max", y_max, "must be > 0 and finite")
         check(math.isfinite(probe_y) and 0 < probe_y < y_max, "probe_y", probe_y,
               f"must lie in (0, y_max={y_max})")
@@ -132,6 +139,7 @@ class AdaptiveExcitation:
         check(math.isfinite(recover) and recover >= 0, "guard_recover", recover,
               "must be >= 0 (0: the scale never recovers)")
         self.T, self.n_excite, self.y_max = T, n_excite, y_max
+        self.fallback = fallback
         self.probe_y, self.probe_u0, self.probe_u_max = probe_y, probe_u0, probe_u_max
         self.probe_rate = math.log(2.0) / probe_doubling
         self.n_hold = max(1, int(round(probe_hold / T)))
@@ -157,10 +165,11 @@ class AdaptiveExcitation:
         c[C_QMIN] = math.inf
         return c
 
-    def __call__(self, c: np.ndarray, k: int, y: float, ydot: float = 0.0) -> float:
+    def __call__(self, c: np.ndarray, k: int, y: float, ydot: float = 0.0,
+                 bridged: bool = False) -> float:
         """The excitation of sample ``k`` for the measurement ``y`` (and the observer's estimate
         ``ydot`` of its rate, for the guard); advances ``c`` in place. Whether it raises depends on
-        ``c``, ``k`` and ``y`` only.
+        ``c``, ``k`` and ``y`` only. ``bridged``: ``y`` is interpolated, not measured.
 
         Raises
         ------
@@ -178,6 +187,11 @@ class AdaptiveExcitation:
                 f"commissioning: the gain probe took {c[C_K2] * T:.2f} s, leaving "
                 f"{c[C_ERRVAL]:.2f} s of excitation (at least 1 s is needed); lengthen "
                 "commissioning_time or speed up the probe (probe_doubling)")
+        if c[C_ERROR] == ERR_NO_SIGNAL:
+            raise ControllerError(
+                f"commissioning: measurement y stuck at {float(c[C_Y0])!r}: it has not changed once "
+                f"since commissioning started, while the gain probe drove u up to "
+                f"{c[C_UHOLD]:.3g} N.m: no sensor is connected to y, or it is stuck")
         if not abs(y) <= self.y_max:
             raise ControllerError(
                 f"commissioning stopped at t={k * T:.2f} s after its start: |y|={abs(y):.3g} rad "
@@ -189,6 +203,10 @@ class AdaptiveExcitation:
         if k == 0:
             c[C_Y0] = y
         stage = int(c[C_STAGE])
+        if bridged and stage <= STAGE_HOLD:
+            c[C_STAGE] = stage = STAGE_FIXED        # open loop: nothing to conclude from
+        if stage == STAGE_FIXED:
+            return self.fallback(k * T) if k < self.n_excite else 0.0
         self._noise(c, k, y, stage)
         if k >= self.n_excite:
             if stage < STAGE_EXCITE:
@@ -269,7 +287,9 @@ class AdaptiveExcitation:
         y0 = c[C_Y0]
         moved = 0.5 * (c[C_YSUM] / c[C_NSUM] - y0 + c[C_HPEAK])   # mean and peak of the hold
         if abs(moved) < 0.25 * self.probe_y:
-            c[C_ERROR], c[C_ERRVAL] = ERR_NOT_MOVED, moved     # raised at the next sample
+            # raised at the next sample
+            still = not math.isfinite(c[C_QMIN])         # y has not changed once
+            c[C_ERROR], c[C_ERRVAL] = (ERR_NO_SIGNAL if still else ERR_NOT_MOVED), moved
             return
         gain = c[C_UHOLD] / (math.sin(y0 + moved) - math.sin(y0))
         B = gain * self.sin_bias
@@ -285,4 +305,4 @@ class AdaptiveExcitation:
         c[C_STAGE] = STAGE_EXCITE
 
 
-_STAGES = ("probe", "hold", "excite", "settle")
+_STAGES = ("probe", "hold", "excite", "settle", "fixed")

@@ -232,7 +232,7 @@ class Controller:
                 cfg.probe_u_max, cfg.probe_hold, cfg.bias_angle, cfg.excitation_rms_ratio,
                 cfg.excitation_omega_min, cfg.excitation_omega_max, cfg.excitation_n,
                 cfg.excitation_seed, cfg.excitation_taper, cfg.guard, cfg.guard_factor,
-                cfg.guard_interval, cfg.guard_lookahead, cfg.guard_recover)
+                cfg.guard_interval, cfg.guard_lookahead, cfg.guard_recover, self.excitation)
             # the gain probe and its hold take 1-2 s: a shorter excitation keeps the fixed one
             # (the parameters are checked all the same)
             if self.n_comm == 0 or self.n_excite * cfg.T < ADAPTIVE_MIN_TIME:
@@ -503,7 +503,7 @@ class Controller:
         x = work.xe[:m]
         if t_idx < 0:
             if self.adaptive is not None:
-                u = self.adaptive(work.comm, work.k, y, float(work.xe[1]))
+                u = self.adaptive(work.comm, work.k, y, float(work.xe[1]), bridged)
             else:
                 u = self.excitation(work.k * T) if work.k < self.n_excite else 0.0
             out = None

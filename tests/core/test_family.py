@@ -47,9 +47,32 @@ def test_an_arm_the_probe_cannot_move_stops_commissioning_with_the_reason():
     ctrl = Controller(default_config())
     s = ctrl.initial_state()
     with pytest.raises(ControllerError, match="moved .* only .* raise probe_u_max"):
-        for _ in range(ctrl.n_comm):
-            ctrl.step(s, 0.01)                 # y never moves: no arm at the other end
+        for k in range(ctrl.n_comm):
+            ctrl.step(s, 0.01 + 1e-4 * math.sin(k))   # a sensor that reads, an arm that hardly moves
     assert 0 < s.k < ctrl.n_excite            # stopped during the probe, state kept
+
+
+def test_a_measurement_that_never_changes_is_a_stuck_sensor():
+    ctrl = Controller(default_config())
+    s = ctrl.initial_state()
+    with pytest.raises(ControllerError, match=r"measurement y stuck at 0.01: it has not changed"):
+        for _ in range(ctrl.n_comm):
+            ctrl.step(s, 0.01)                 # not one count of change under 20 N.m
+    assert 0 < s.k < ctrl.n_excite
+
+
+def test_bridged_probe_samples_fall_back_to_the_fixed_excitation():
+    """Open loop (samples bridged between communication points) measures nothing: commissioning
+    runs the fixed excitation from there, and concludes nothing about the arm."""
+    ctrl = Controller(default_config())
+    s = ctrl.initial_state()
+    ctrl.step(s, 0.0)
+    u = [ctrl.bridge(s, 0.0) for _ in range(15)]
+    assert u == [s.u] * 15                    # bridged samples hold the torque
+    for _ in range(ctrl.n_excite - s.k):
+        u_k = ctrl.step(s, 0.0, after_gap=True)
+        assert u_k == ctrl.excitation((s.k - 1) * ctrl.config.T)
+    assert ctrl.step(s, 0.0) == 0.0           # then the quiet settle
 
 
 def test_leaving_y_max_while_commissioning_is_an_error_saying_so():

@@ -25,11 +25,12 @@ import numpy as np
 import pytest
 
 from cosim.build import FMU_SPECS, build_fmus
+from fmu_src.core.configs import default_config
 
 REPO = Path(__file__).resolve().parents[2]
 TOOLS_ENV, REQUIRE_ENV = "NFBC_FMI_TOOLS", "NFBC_REQUIRE_FMI_TOOLS"
 H = 0.01
-# FMU -> stop time (s). The controller alone stops itself at 0.72 s (see the test below).
+# FMU -> stop time (s). The controller alone stops itself at 2.6 s (see the test below).
 STOP = {"FlexibleJointPlant": 3.0, "DcMotorArm": 3.0, "NeuroFuzzyController": 2.0,
         "PidController": 3.0, "ExactModelController": 3.0, "ClosedLoop": 20.0}
 RTOL = 1e-12
@@ -159,13 +160,19 @@ def test_fmu_runs_in_c_importer_with_fmpys_numbers(dist, tmp_path, name, importe
 
 @pytest.mark.parametrize("importer", ["fmusim", "fmuCheck"])
 def test_controller_alone_says_why_it_stops(dist, tmp_path, importer):
-    """fmusim and fmuCheck feed the controller its start value y = 0: after max_missing samples of
-    a stuck sensor it refuses the step (fmi2Discard, fmi2Terminated true) and says why at
-    fmi2Error, which both tools show with their default settings. Both start at the
-    DefaultExperiment's start time 0: tracking (and the reference's motion the stuck-sensor test
-    needs) starts at commissioning_time = 10 s, the refusal comes 0.72 s later."""
+    """fmusim and fmuCheck feed the controller its start value y = 0, at h = T: a stuck or
+    unconnected sensor. Commissioning's gain probe doubles its torque every probe_doubling seconds
+    from probe_u0 up to probe_u_max, holds it for probe_hold, and then, y not having changed once,
+    refuses the next step (fmi2Discard, fmi2Terminated true) and says why at fmi2Error, which both
+    tools show with their default settings."""
+    cfg = default_config()
+    assert cfg.commissioning == "adaptive"
+    probe = cfg.probe_doubling * math.log2(cfg.probe_u_max / cfg.probe_u0)
+    probe = math.ceil(probe / cfg.T - 1e-9) * cfg.T          # the sample that reaches probe_u_max
+    refused = probe + cfg.probe_hold + cfg.T        # the step that starts after the hold's end
     run = run_fmusim if importer == "fmusim" else run_fmucheck
     result, log = run(dist["NeuroFuzzyController"], 12.0, tmp_path)
-    assert abs(result["time"][-1] - 10.72) < 0.015, result["time"][-1]
-    assert "measurement y stuck at 0.0" in log and "max_missing=50" in log, log[-2000:]
-    assert result["sensor_ok"][-1] == 0.0
+    # fmusim's last row is the refused step's start, fmuCheck's the row before it
+    last = result["time"][-1]
+    assert refused - cfg.T - 1e-9 <= last <= refused + 1e-9, (last, refused)
+    assert "measurement y stuck at 0.0" in log and "has not changed once" in log, log[-2000:]
