@@ -450,10 +450,11 @@ def test_fmpy_simulate_command_runs_the_controller_standalone(controller_fmu, tm
     assert rows["sensor_ok"][-1] == 0.0                        # and y = 0 is flagged as stuck
 
 
-def test_adaptive_commissioning_stops_when_nothing_moves(instantiate):
+def test_adaptive_commissioning_stops_when_y_never_changes(instantiate):
     """Default (adaptive) commissioning with y held at 0: the gain probe raises its torque to
-    probe_u_max, measures no motion and stops the run with a message saying so (a discarded
-    step; the state before it is kept)."""
+    probe_u_max, sees y not change once and stops the run naming a stuck or unconnected sensor (a
+    discarded step; the state before it is kept). An arm that moves too little under the probe
+    is tests/core/test_family.py's."""
     inst = instantiate("controller")
     init(inst, {}, start_time=-10.0)
     k = 0
@@ -464,7 +465,7 @@ def test_adaptive_commissioning_stops_when_nothing_moves(instantiate):
     assert info.value.status == FMI2_DISCARD
     assert 100 < k < 800                                   # during the probe, not at once
     message = inst.messages(FMI2_ERROR)
-    assert "moved 0 rad only" in message and "probe_u_max" in message, message
+    assert "measurement y stuck at 0.0" in message and "has not changed once" in message, message
 
 
 def test_missing_sample_is_bridged_flagged_and_limited(instantiate):

@@ -103,20 +103,28 @@ def test_state_round_trips_and_resets_do_not_accumulate(instantiate):
             inst.call("setFMUstate", inst.call("deSerializeFMUstate",
                                                inst.call("serializeFMUstate", s)))
             inst.call("freeFMUstate", s)
-        gc.collect()
-        before = tracemalloc.get_traced_memory()[0]
-        for _ in range(60):
-            s = inst.call("getFMUstate")
-            blob = inst.call("serializeFMUstate", s)
-            r = inst.call("deSerializeFMUstate", blob)
-            inst.call("setFMUstate", r)
-            inst.call("freeFMUstate", s)
-            inst.call("freeFMUstate", r)
-        gc.collect()
-        after = tracemalloc.get_traced_memory()[0]
+        # two windows of 60 cycles: a leak grows in both; a one-off allocation elsewhere in the
+        # process (a cache filled the first time some path runs: seen once in a full-suite run,
+        # 33 KB) in one of them only
+        growth, sites = [], []
+        for _ in range(2):
+            gc.collect()
+            snap = tracemalloc.take_snapshot()
+            before = tracemalloc.get_traced_memory()[0]
+            for _ in range(60):
+                s = inst.call("getFMUstate")
+                blob = inst.call("serializeFMUstate", s)
+                r = inst.call("deSerializeFMUstate", blob)
+                inst.call("setFMUstate", r)
+                inst.call("freeFMUstate", s)
+                inst.call("freeFMUstate", r)
+            gc.collect()
+            growth.append(tracemalloc.get_traced_memory()[0] - before)
+            sites.append(tracemalloc.take_snapshot().compare_to(snap, "lineno")[:3])
     finally:
         tracemalloc.stop()
-    assert after - before < 32 * 1024, (before, after)    # measured: ~40 B per cycle (FMPy)
+    # measured alone: 25.8 KB in the first window (one-off), 3.7 KB in the second (60 B per cycle)
+    assert min(growth) < 32 * 1024, (growth, sites)
     assert steps(inst, 20, 5) == _replay(fresh, 5, 20)   # as if nothing had happened
 
     for _ in range(10):
