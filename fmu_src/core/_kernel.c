@@ -323,11 +323,10 @@ static int model_view(const nfbc_model *src, model_t *md)
     return 0;
 }
 
-/* F_hat(x, u) of the chain model into out[m]; returns 0, or 1 if the networks are undefined */
-static int model_F(const model_t *md, const double *x, double u, const double *theta, double *out)
+/* f_hat_m(x), g_hat_m(x) of the last equation into fg[2] (g clipped to its bounds); returns 0, or 1
+ * if the networks are undefined */
+static int model_last(const model_t *md, const double *theta, const double *x, double *fg)
 {
-    int m = md->m;
-    for (int i = 0; i < m - 1; ++i) out[i] = md->f[i] + md->g[i] * x[i + 1];
     double fv = md->f_m, gv = md->g_m;
     if (md->has_f) fv = anfis_value(&md->fnet, x, theta);
     if (md->has_g) {
@@ -335,8 +334,19 @@ static int model_F(const model_t *md, const double *x, double u, const double *t
         if (gv < md->g_lo) gv = md->g_lo;
         if (gv > md->g_hi) gv = md->g_hi;
     }
-    if (isnan(fv) || isnan(gv)) return 1;
-    out[m - 1] = fv + gv * u;
+    fg[0] = fv;
+    fg[1] = gv;
+    return (isnan(fv) || isnan(gv)) ? 1 : 0;
+}
+
+/* F_hat(x, u) of the chain model into out[m]; returns 0, or 1 if the networks are undefined */
+static int model_F(const model_t *md, const double *x, double u, const double *theta, double *out)
+{
+    int m = md->m;
+    double fg[2];
+    for (int i = 0; i < m - 1; ++i) out[i] = md->f[i] + md->g[i] * x[i + 1];
+    if (model_last(md, theta, x, fg)) return 1;
+    out[m - 1] = fg[0] + fg[1] * u;
     return 0;
 }
 
@@ -400,19 +410,6 @@ static int model_advance(const model_t *md, const double *theta, double *xi, dou
     return 0;
 }
 
-static int model_last(const model_t *md, const double *theta, const double *x, double *fg)
-{
-    double fv = md->f_m, gv = md->g_m;
-    if (md->has_f) fv = anfis_value(&md->fnet, x, theta);
-    if (md->has_g) {
-        gv = anfis_value(&md->gnet, x, theta + md->nf);
-        if (gv < md->g_lo) gv = md->g_lo;
-        if (gv > md->g_hi) gv = md->g_hi;
-    }
-    fg[0] = fv;
-    fg[1] = gv;
-    return (isnan(fv) || isnan(gv)) ? 1 : 0;
-}
 
 /* Observer (12) over one sample: xe[n_xe] in place (open_loop: no output injection, for a missing
  * sample); theta holds n_theta parameters. Returns 0 ok, 1 undefined model, 2 non-finite,
