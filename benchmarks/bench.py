@@ -53,7 +53,7 @@ def _median_us(fn, n: int, repeat: int) -> float:
 def core_step(repeat: int, use_kernel: bool) -> dict:
     """Per-step cost on the recorded closed-loop measurements of scenario (b): in tracking (the
     headline figure) and while commissioning (26 consequents adapting instead of 6)."""
-    from fmu_src.core.configs import default_config
+    from fmu_src.core.config_file import default_config
     from fmu_src.core.stack import Controller
 
     ys = np.load(ROOT / "tests/core/data/reference_trajectories.npz")["b_y"]

@@ -31,7 +31,7 @@ def one(args):
     du_noise, sensor = args
     from cosim.simulate import SCENARIOS, Scenario, simulate
     from fmu_src.core import stack
-    from fmu_src.core.configs import default_config
+    from fmu_src.core.config_file import default_config
 
     levels = []
     orig = stack.Controller._smoothing_level

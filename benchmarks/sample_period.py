@@ -33,7 +33,8 @@ sys.path.insert(0, str(ROOT))
 
 from cosim import metrics  # noqa: E402
 from cosim.simulate import simulate  # noqa: E402
-from fmu_src.core.configs import T_REF, default_config  # noqa: E402
+from fmu_src.core.configs import T_REF  # noqa: E402
+from fmu_src.core.config_file import default_config  # noqa: E402
 from fmu_src.core.errors import ConfigError  # noqa: E402
 
 WINDOWS = {"a": (0.0, 40.0), "b": (50.0, 100.0)}

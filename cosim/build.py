@@ -117,7 +117,7 @@ FMU_SPECS: dict[str, FmuSpec] = {
     "exact": FmuSpec(
         model="ExactModelController",
         module="nfbc_exact_fmu",
-        target="fmu_src.exact_fmu",
+        target="plant_model.exact_fmu",
         sources=("fmu_src", "plant_model"),
         requirements=("numpy", "scipy"),
     ),

@@ -6,7 +6,7 @@ controller:
 ``nfbc``   the scenario's own controller FMU (dist/NeuroFuzzyController.fmu in the shipped ones);
 ``pid``    dist/PidController.fmu, the PID baseline (fmu_src/pid_fmu.py, docs/baselines.md);
 ``exact``  dist/ExactModelController.fmu, the same observer and backstepping law with the plant's
-           true model (fmu_src/exact_fmu.py). It is *told the plant*: every start value and event
+           true model (plant_model/exact_fmu.py). It is *told the plant*: every start value and event
            the scenario applies to a parameter of the plant is applied to its copy of that parameter
            too, and its ``plant`` parameter is set from the plant FMU's model identifier.
 
@@ -58,7 +58,7 @@ CONTROLLERS: dict[str, Controller] = {
 
 # Plant FMU model identifier -> value of the exact baseline's ``plant`` parameter; the baseline's
 # copies of the plant parameters are named as the plant FMU's, with the prefix of
-# fmu_src.exact_fmu.PLANTS (tests/baselines check that the two agree).
+# plant_model.exact_fmu.PLANTS (tests/baselines check that the two agree).
 TOLD_PLANTS = {"FlexibleJointPlant": "flexible_joint", "DcMotorArm": "dc_motor_arm"}
 _TOLD_PREFIX = {"flexible_joint": "", "dc_motor_arm": "dc."}
 

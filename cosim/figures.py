@@ -136,7 +136,7 @@ def make_figures(run_dir, config=None) -> list[Path]:
 
 def _membership(run_dir: Path, config, plt) -> Path:
     from fmu_src.core.anfis import bell
-    from fmu_src.core.configs import default_config
+    from fmu_src.core.config_file import default_config
 
     cfg = config or _run_config(run_dir) or default_config()
     funcs = [(f"{kind}{i}", getattr(cfg.structure, kind)[i - 1])
@@ -177,7 +177,8 @@ def _run_config(run_dir: Path):
     if not isinstance(name, str) or name == "default":
         return None
     from fmu_src.core.config_file import load_config
-    from fmu_src.core.configs import DEFAULT_CONFIG_FILE, paper_config
+    from fmu_src.core.configs import paper_config
+    from fmu_src.core.config_file import DEFAULT_CONFIG_FILE
     if name == "paper":
         return paper_config()
     path = Path(name) if Path(name).is_absolute() else DEFAULT_CONFIG_FILE.parent / name

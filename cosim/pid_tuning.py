@@ -34,7 +34,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from fmu_src.core.configs import default_config
+from fmu_src.core.config_file import default_config
 from fmu_src.core.pid import TUNED, PidController, PidGains, pid_step
 from fmu_src.core.reference import Reference
 from plant_model import dc_motor_arm as dc
@@ -57,7 +57,7 @@ def scenario_config(key: str):
 
     if SCENARIOS[key].plant_model == "dc_motor_arm":
         from fmu_src.core.config_file import load_config
-        from fmu_src.core.configs import DEFAULT_CONFIG_FILE
+        from fmu_src.core.config_file import DEFAULT_CONFIG_FILE
 
         return load_config(DEFAULT_CONFIG_FILE.parent / "dc_motor_arm.toml")
     return default_config()

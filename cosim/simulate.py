@@ -16,7 +16,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fmu_src.core.configs import ControllerConfig, default_config, paper_config
+from fmu_src.core.config_file import default_config
+from fmu_src.core.configs import ControllerConfig, paper_config
 from fmu_src.core.errors import ControllerError
 from fmu_src.core.stack import Controller
 from plant_model import dc_motor_arm as dc

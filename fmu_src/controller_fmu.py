@@ -60,7 +60,8 @@ from pathlib import Path
 from pythonfmu.enums import Fmi2Causality, Fmi2Variability
 
 from .core.config_file import load_config
-from .core.configs import default_config, paper_config
+from .core.configs import paper_config
+from .core.config_file import default_config
 from .core.limits import BOUNDS
 from .core.stack import Controller, ControllerState
 from .fmi_support import ProjectSlave, tunable

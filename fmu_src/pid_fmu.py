@@ -34,7 +34,7 @@ import numpy as np
 from pythonfmu.enums import Fmi2Causality, Fmi2Variability
 
 from .controller_fmu import base_config
-from .core.configs import default_config
+from .core.config_file import default_config
 from .core.limits import BOUNDS
 from .core.pid import TUNED, PidGains, PidState
 from .core.pid import PidController as PidCore

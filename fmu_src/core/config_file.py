@@ -31,6 +31,7 @@ are refused.
 """
 from __future__ import annotations
 
+import functools
 import math
 import tomllib
 from dataclasses import fields
@@ -38,12 +39,12 @@ from math import comb
 from pathlib import Path
 
 from .anfis import AnfisSpec, MembershipSet
-from .configs import _VECTORS, ControllerConfig
+from .configs import VECTORS, ControllerConfig
 from .errors import ConfigError
 from .limits import check_count
 from .structure import Identified, Known, PlantStructure
 
-__all__ = ["load_config", "parse_config"]
+__all__ = ["DEFAULT_CONFIG_FILE", "default_config", "load_config", "parse_config"]
 
 _NET_KEYS = {"premises", "rules", "consequent_signals", "consequent_scales", "order", "output_scale",
              "prior", "lower", "upper"}
@@ -137,7 +138,7 @@ def parse_config(data: dict) -> ControllerConfig:
     allowed = {f.name for f in fields(ControllerConfig)} - {"name", "structure"}
     _unknown("parameters", params, allowed)
     defaults = ControllerConfig.__dataclass_fields__
-    for vec in _VECTORS:
+    for vec in VECTORS:
         if vec == "L":
             continue
         v = params.get(vec, defaults[vec].default[0])
@@ -152,3 +153,17 @@ def parse_config(data: dict) -> ControllerConfig:
         if isinstance(val, list):
             raise ConfigError(f"parameters.{key}={val!r}: must be a single value")
     return ControllerConfig(name=str(data.get("name", "custom")), structure=structure, **params)
+
+
+DEFAULT_CONFIG_FILE = Path(__file__).resolve().parent.parent / "configs" / "flexible_joint.toml"
+
+
+@functools.lru_cache(maxsize=1)
+def default_config() -> ControllerConfig:
+    """The configuration users get: ``fmu_src/configs/flexible_joint.toml`` (normal form, filter
+    identification, commissioning).
+
+    Read once per process and cached (the object is immutable): an FMU whose resources folder is
+    removed after its first instance keeps working.
+    """
+    return load_config(DEFAULT_CONFIG_FILE)

@@ -21,7 +21,6 @@ import functools
 import math
 import re
 from dataclasses import dataclass, fields, replace
-from pathlib import Path
 
 from .anfis import AnfisSpec, MembershipSet
 from .errors import ConfigError, check
@@ -29,10 +28,10 @@ from .limits import check_count, check_size
 from .rls import FORGETTING
 from .structure import Identified, Known, PlantStructure
 
-__all__ = ["ControllerConfig", "PerSample", "default_config", "paper_config",
-           "flexible_joint_physical", "DEFAULT_CONFIG_FILE", "INTEGER_PARAMETERS", "T_REF"]
+__all__ = ["ControllerConfig", "PerSample", "paper_config", "flexible_joint_physical",
+           "INTEGER_PARAMETERS", "T_REF", "VECTORS"]
 
-_VECTORS = ("L", "c", "mu", "Gamma", "sigma", "g_U")
+VECTORS = ("L", "c", "mu", "Gamma", "sigma", "g_U")
 # the integer parameters (FMU Integer variables), each bounded by limits.BOUNDS[name]
 INTEGER_PARAMETERS = ("observer_substeps", "max_missing", "id_recover", "ref_order", "excitation_n",
                       "excitation_seed")
@@ -227,7 +226,7 @@ class ControllerConfig:
             check(self.identify, "commissioning_time", self.commissioning_time,
                   "a commissioning phase needs the identifier (identify=True) -- or set it to 0")
         check(self.x0 is None or math.isfinite(self.x0), "x0", self.x0, "must be finite")
-        for name in _VECTORS:
+        for name in VECTORS:
             if name != "L":
                 check(len(getattr(self, name)) == m, name, getattr(self, name),
                       f"needs one value per step (m={m})")
@@ -298,7 +297,7 @@ class ControllerConfig:
             if f.name in ("name", "structure", "vsc_steps", "vsc_weights"):
                 continue
             v = getattr(self, f.name)
-            if f.name in _VECTORS:
+            if f.name in VECTORS:
                 for i, x in enumerate(v, 1):
                     out[f"{f.name}[{i}]"] = float(x)
             elif f.name == "x0":
@@ -343,7 +342,7 @@ class ControllerConfig:
             mv = re.fullmatch(r"(\w+)\[(\d+)\]", name)
             if "." in name:
                 struct[name] = v
-            elif mv and mv.group(1) in _VECTORS:
+            elif mv and mv.group(1) in VECTORS:
                 vec.setdefault(mv.group(1), {})[int(mv.group(2))] = v
             else:
                 top[name] = _coerce(name, v, type(known[name]))
@@ -447,21 +446,6 @@ def flexible_joint_physical(rules: str = "paired", as_printed: bool = True) -> P
         g=(Known(1.0), Identified(net), Known(1.0), Identified(net)),
         as_printed=as_printed,
         names=("theta_l", "theta_l'", "theta_m", "theta_m'"))
-
-
-DEFAULT_CONFIG_FILE = Path(__file__).resolve().parent.parent / "configs" / "flexible_joint.toml"
-
-
-@functools.lru_cache(maxsize=1)
-def default_config() -> ControllerConfig:
-    """The configuration users get: ``fmu_src/configs/flexible_joint.toml`` (normal form, filter
-    identification, commissioning).
-
-    Read once per process and cached (the object is immutable): an FMU whose resources folder is
-    removed after its first instance keeps working.
-    """
-    from .config_file import load_config
-    return load_config(DEFAULT_CONFIG_FILE)
 
 
 def paper_config(rules: str = "paired") -> ControllerConfig:

@@ -10,7 +10,7 @@ from fmpy.validation import validate_fmu
 
 from cosim.cli import main
 from fmu_src.core.config_file import load_config
-from fmu_src.core.configs import DEFAULT_CONFIG_FILE, default_config
+from fmu_src.core.config_file import DEFAULT_CONFIG_FILE, default_config
 from fmu_src.core.pid import TUNED, PidController
 from fmu_src.core.stack import Controller
 from plant_model import flexible_joint as fj
@@ -200,7 +200,7 @@ def test_exact_fmu_refuses_a_fixed_plant_parameter_change_and_a_wrong_order(dist
 
 def test_exact_fmu_exposes_the_plant_parameters_as_the_plant_fmus_do(dist, unpacked):
     from cosim.compare import _TOLD_PREFIX, TOLD_PLANTS
-    from fmu_src.exact_fmu import PLANTS
+    from plant_model.exact_fmu import PLANTS
 
     _, md = unpacked(dist / "ExactModelController.fmu")
     by_name = {v.name: v for v in md.modelVariables}

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from cosim.pid_tuning import batch_plant_step, evaluate_batch, simulate_pid
-from fmu_src.core.configs import default_config
+from fmu_src.core.config_file import default_config
 from fmu_src.core.errors import ConfigError
 from fmu_src.core.pid import TUNED, PidController, PidGains, pid_step
 from fmu_src.core.stack import Controller

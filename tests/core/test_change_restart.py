@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from fmu_src.core.configs import default_config
+from fmu_src.core.config_file import default_config
 from fmu_src.core.errors import ConfigError
 from fmu_src.core.identifier import ChangeDetector, filter_transient_basis
 from fmu_src.core.rls import rls_update

@@ -10,7 +10,8 @@ import pytest
 
 from cosim import metrics
 from cosim.simulate import simulate
-from fmu_src.core.configs import default_config, paper_config
+from fmu_src.core.configs import paper_config
+from fmu_src.core.config_file import default_config
 
 pytestmark = pytest.mark.slow
 

@@ -5,7 +5,8 @@ import re
 import numpy as np
 import pytest
 
-from fmu_src.core.configs import default_config, paper_config
+from fmu_src.core.configs import paper_config
+from fmu_src.core.config_file import default_config
 from fmu_src.core.errors import ConfigError, ControllerError
 from fmu_src.core.stack import Controller, ControllerState
 from fmu_src.core.structure import Identified, Known, PlantStructure

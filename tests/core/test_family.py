@@ -10,7 +10,7 @@ import pytest
 from cosim import metrics
 from cosim.faults import SensorFault
 from cosim.simulate import SCENARIOS, Scenario, simulate
-from fmu_src.core.configs import default_config
+from fmu_src.core.config_file import default_config
 from fmu_src.core.errors import ControllerError
 from fmu_src.core.excitation import AdaptiveExcitation
 from fmu_src.core.noise import LEVELS

@@ -8,7 +8,7 @@ from scipy.integrate import solve_ivp
 from cosim import metrics
 from cosim.simulate import simulate
 from fmu_src.core.config_file import load_config, parse_config
-from fmu_src.core.configs import DEFAULT_CONFIG_FILE, default_config
+from fmu_src.core.config_file import DEFAULT_CONFIG_FILE, default_config
 from fmu_src.core.errors import ConfigError
 from fmu_src.core.stack import Controller
 from plant_model import dc_motor_arm as dc

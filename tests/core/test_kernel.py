@@ -7,9 +7,9 @@ import pytest
 
 from cosim.simulate import simulate
 from fmu_src.core import kernel
-from fmu_src.core.configs import default_config
+from fmu_src.core.config_file import default_config
 from fmu_src.core.config_file import load_config
-from fmu_src.core.configs import DEFAULT_CONFIG_FILE
+from fmu_src.core.config_file import DEFAULT_CONFIG_FILE
 from fmu_src.core.stack import Controller, ControllerState
 
 REFERENCE = np.load(__import__("pathlib").Path(__file__).with_name("data") / "reference_trajectories.npz")

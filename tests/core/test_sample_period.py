@@ -13,7 +13,8 @@ import pytest
 
 from cosim import metrics
 from cosim.simulate import simulate
-from fmu_src.core.configs import T_REF, default_config
+from fmu_src.core.configs import T_REF
+from fmu_src.core.config_file import default_config
 from fmu_src.core.errors import ConfigError
 
 pytestmark = pytest.mark.slow

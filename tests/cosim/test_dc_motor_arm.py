@@ -47,7 +47,7 @@ def test_dc_motor_arm_tracks(dc_run):
 def test_dc_motor_arm_fmu_loop_equals_the_in_process_loop(dc_run):
     from cosim.simulate import simulate
     from fmu_src.core.config_file import load_config
-    from fmu_src.core.configs import DEFAULT_CONFIG_FILE
+    from fmu_src.core.config_file import DEFAULT_CONFIG_FILE
 
     ref = simulate("dc", load_config(DEFAULT_CONFIG_FILE.parent / "dc_motor_arm.toml"))
     assert ref["status"] == "ok", ref["message"]

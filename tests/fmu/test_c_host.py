@@ -24,7 +24,7 @@ import pytest
 from fmpy.fmi2 import FMU2Slave
 
 from cosim.fmi_binary import SOURCE, BinaryError, compile_binary
-from fmu_src.core.configs import default_config
+from fmu_src.core.config_file import default_config
 from fmu_src.core.stack import Controller
 from plant_model.flexible_joint import FlexibleJointParams, step
 

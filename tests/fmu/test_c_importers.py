@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 
 from cosim.build import FMU_SPECS, build_fmus
-from fmu_src.core.configs import default_config
+from fmu_src.core.config_file import default_config
 
 REPO = Path(__file__).resolve().parents[2]
 TOOLS_ENV, REQUIRE_ENV = "NFBC_FMI_TOOLS", "NFBC_REQUIRE_FMI_TOOLS"

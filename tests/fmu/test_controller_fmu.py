@@ -10,7 +10,8 @@ import pytest
 from fmpy.fmi1 import FMICallException
 from fmpy.validation import validate_fmu
 
-from fmu_src.core.configs import default_config, paper_config
+from fmu_src.core.configs import paper_config
+from fmu_src.core.config_file import default_config
 from fmu_src.core.stack import Controller
 from plant_model import flexible_joint as fj
 

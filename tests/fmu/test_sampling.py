@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from fmpy.fmi1 import FMICallException
 
-from fmu_src.core.configs import default_config
+from fmu_src.core.config_file import default_config
 from fmu_src.sampling import SampleClock, StepPlan
 
 T = 0.01

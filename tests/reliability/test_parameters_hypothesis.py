@@ -33,7 +33,7 @@ import numpy as np
 from hypothesis import HealthCheck, assume, event, given, settings
 from hypothesis import strategies as st
 
-from fmu_src.core.configs import default_config
+from fmu_src.core.config_file import default_config
 from fmu_src.core.errors import ConfigError, ControllerError
 from fmu_src.core.stack import Controller
 

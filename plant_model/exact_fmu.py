@@ -31,15 +31,15 @@ from dataclasses import fields
 
 from pythonfmu.enums import Fmi2Causality, Fmi2Variability
 
-from plant_model import dc_motor_arm, flexible_joint, normal_form
-from plant_model.dc_motor_fmu import _PARAMETERS as _DC_PARAMETERS
-from plant_model.dc_motor_fmu import DcMotorArm
-from plant_model.plant_fmu import _TABLE_1
+from fmu_src.controller_fmu import NeuroFuzzyController, base_config
+from fmu_src.core.stack import Controller
+from fmu_src.core.structure import Known
+from fmu_src.fmi_support import tunable
 
-from .controller_fmu import NeuroFuzzyController, base_config
-from .core.stack import Controller
-from .core.structure import Known
-from .fmi_support import tunable
+from . import dc_motor_arm, flexible_joint, normal_form
+from .dc_motor_fmu import _PARAMETERS as _DC_PARAMETERS
+from .dc_motor_fmu import DcMotorArm
+from .plant_fmu import _TABLE_1
 
 __all__ = ["ExactModelController", "PLANTS"]
 
