@@ -38,12 +38,13 @@ J. A. Farrell, M. Polycarpou, M. Sharma, W. Dong, "Command filtered backstepping
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import expm
 
+from .discretize import expm
 from .errors import check
 from .limits import check_size
 from .structure import Known
@@ -121,18 +122,20 @@ class Backstepping:
             check(tuple(gains.vsc_steps) in ((), (m,)), "vsc_steps", gains.vsc_steps,
                   f"with analytic derivatives VSC acts at the last step only (step {m})")
             self._forms()
-        if gains.derivative == "command_filter":
-            om, ze = gains.cf_omega, gains.cf_zeta
-            A = np.array([[0.0, 1.0], [-om * om, -2 * ze * om]])
-            M = np.zeros((3, 3))
-            M[:2, :2] = A
-            M[1, 2] = om * om
-            E = expm(M * T)
-            self.cf_Phi, self.cf_Gam = E[:2, :2].copy(), E[:2, 2].copy()
         self.vsc_mask = np.zeros(m, dtype=bool)
         for s in gains.vsc_steps:
             self.vsc_mask[s - 1] = True
         self.const_w = None if isinstance(gains.vsc_weights, str) else np.array(gains.vsc_weights, float)
+
+    @functools.cached_property
+    def _command_filter(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(Phi, Gam)`` of the command filter over one sample (computed on first use)."""
+        om, ze = self.gains.cf_omega, self.gains.cf_zeta
+        M = np.zeros((3, 3))
+        M[:2, :2] = [[0.0, 1.0], [-om * om, -2 * ze * om]]
+        M[1, 2] = om * om
+        E = expm(M * self.T)
+        return E[:2, :2].copy(), E[:2, 2].copy()
 
     # ---- analytic path -------------------------------------------------------------------------
     def _forms(self) -> None:
@@ -284,5 +287,6 @@ class Backstepping:
         q = cf[i - 1]
         if not math.isfinite(q[0]):
             q[:] = (xd_now, 0.0)
-        q[:] = self.cf_Phi @ q + self.cf_Gam * xd_now
+        Phi, Gam = self._command_filter
+        q[:] = Phi @ q + Gam * xd_now
         return float(q[1])

@@ -23,7 +23,6 @@ import functools
 import math
 
 import numpy as np
-from scipy.linalg import solve_discrete_lyapunov
 
 from .errors import ConfigError, ControllerError
 from .observer import Observer
@@ -88,6 +87,7 @@ def noise_gain(m: int, eta: float, L: tuple, substeps: int, T: float, form_x: tu
     G, D = step(np.zeros(n_s), 1.0)
     if not np.all(np.isfinite(Fm)) or np.max(np.abs(np.linalg.eigvals(Fm))) >= 1.0 - 1e-9:
         return math.inf
+    from scipy.linalg import solve_discrete_lyapunov   # once per controller built: not at import
     P = solve_discrete_lyapunov(Fm, np.outer(G, G))
     h2 = float(H @ P @ H) + D * D
     return math.sqrt(h2) if math.isfinite(h2) and h2 >= 0 else math.inf

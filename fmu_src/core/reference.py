@@ -14,11 +14,12 @@ its derivatives exist.
 """
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
-from scipy.linalg import expm
 
+from .discretize import expm
 from .errors import check
 from .limits import check_count
 
@@ -61,14 +62,8 @@ class Reference:
         A[-1] = -self.a
         B = np.zeros(order)
         B[-1] = gain
-        M = np.zeros((order + 1, order + 1))
-        M[:order, :order] = A
-        M[:order, order] = B
-        E = expm(M * T)
-        self.Phi, self.Gam = E[:order, :order].copy(), E[:order, order].copy()
+        self._B = B
         self._a = [float(v) for v in self.a]
-        self._Phi = [[float(v) for v in row] for row in self.Phi]
-        self._Gam = [float(v) for v in self.Gam]
         self.A = A
         half = period / 2.0 / T
         self.half_period_steps = int(round(half)) if abs(half - round(half)) < 1e-9 else None
@@ -80,6 +75,27 @@ class Reference:
         else:
             phase = int(math.floor(k * self.T / (self.period / 2.0) + 1e-9)) % 2
         return self.amplitude if phase == 0 else -self.amplitude
+
+    @functools.cached_property
+    def _discrete(self) -> tuple:
+        """``(Phi, Gam)`` of the filter with ``r`` held over a sample, and their rows as floats;
+        computed on first use (a controller built only for its output names never discretises)."""
+        order = self.order
+        M = np.zeros((order + 1, order + 1))
+        M[:order, :order] = self.A
+        M[:order, order] = self._B
+        E = expm(M * self.T)
+        Phi, Gam = E[:order, :order].copy(), E[:order, order].copy()
+        return Phi, Gam, [[float(v) for v in row] for row in Phi], [float(v) for v in Gam]
+
+    @property
+    def Phi(self) -> np.ndarray:
+        return self._discrete[0]
+
+    @property
+    def Gam(self) -> np.ndarray:
+        return self._discrete[1]
+
 
     # The sums below run left to right on floats, as in the compiled kernel (_kernel.c), so that
     # every controller tracks bit for bit the same y_d (BLAS kernels may order or fuse them).
@@ -97,7 +113,7 @@ class Reference:
     def advance(self, w: np.ndarray, r: float) -> None:
         """Advance the filter state in place over one sample with ``r`` held."""
         x = [float(v) for v in w]
-        w[:] = [_dot(row, x) + g * r for row, g in zip(self._Phi, self._Gam)]
+        w[:] = [_dot(row, x) + g * r for row, g in zip(self._discrete[2], self._discrete[3])]
 
 
 def _dot(a, b) -> float:

@@ -11,11 +11,12 @@ derivatives (Section 2, last paragraph), which is circular: the observer runs on
 """
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
-from scipy.linalg import expm
 
+from .discretize import expm
 from .errors import check
 
 __all__ = ["StateVariableFilter"]
@@ -49,15 +50,33 @@ class StateVariableFilter:
         B = np.zeros(n)
         B[-1] = self.gain
         self.A, self.B = A, B
+
+    @functools.cached_property
+    def _discrete(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(Phi, G0, G1)``, computed on first use (a controller built only for its output names
+        never discretises)."""
+        n, T = self.n, self.T
         # Augmented exponential: state [w; v; v'] with v' constant over the sample (FOH).
         M = np.zeros((n + 2, n + 2))
-        M[:n, :n] = A
-        M[:n, n] = B
+        M[:n, :n] = self.A
+        M[:n, n] = self.B
         M[n, n + 1] = 1.0
         E = expm(M * T)
-        self.Phi = E[:n, :n].copy()
-        self.G0 = E[:n, n].copy()                    # multiplies v(t_k)
-        self.G1 = E[:n, n + 1].copy() / T            # multiplies v(t_{k+1}) - v(t_k)
+        return E[:n, :n].copy(), E[:n, n].copy(), E[:n, n + 1].copy() / T
+
+    @property
+    def Phi(self) -> np.ndarray:
+        return self._discrete[0]
+
+    @property
+    def G0(self) -> np.ndarray:
+        """Multiplies v(t_k)."""
+        return self._discrete[1]
+
+    @property
+    def G1(self) -> np.ndarray:
+        """Multiplies v(t_{k+1}) - v(t_k)."""
+        return self._discrete[2]
 
     def rest_state(self, v: float) -> np.ndarray:
         """Filter state at rest with a constant input ``v`` (DC gain 1)."""
