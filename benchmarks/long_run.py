@@ -79,7 +79,7 @@ class InstanceRegistry:
 
 def controller_state(inst) -> dict:
     """P, Theta and the observer state of the controller FMU, read through its serialised state."""
-    from fmu_src.core.stack import ControllerState
+    from fmu_src.core.state import ControllerState
     from fmu_src.fmi_support import decode_state
 
     slave = inst.slave

@@ -63,7 +63,8 @@ from .core.config_file import load_config
 from .core.configs import paper_config
 from .core.config_file import default_config
 from .core.limits import BOUNDS
-from .core.stack import Controller, ControllerState
+from .core.stack import Controller
+from .core.state import ControllerState
 from .fmi_support import ProjectSlave, tunable
 from .sampling import SampledSlave
 

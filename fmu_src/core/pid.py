@@ -39,10 +39,9 @@ import numpy as np
 
 from .errors import ConfigError
 from .reference import Reference
+from .state import PHASE_COMMISSIONING, PHASE_TRACKING
 
 __all__ = ["PidGains", "PidState", "PidController", "TUNED", "pid_step"]
-
-PHASE_COMMISSIONING, PHASE_TRACKING = 0, 1
 
 
 @dataclass(frozen=True)

@@ -8,7 +8,8 @@ from fmu_src.core.config_file import default_config
 from fmu_src.core.errors import ConfigError
 from fmu_src.core.identifier import ChangeDetector, filter_transient_basis
 from fmu_src.core.rls import rls_update
-from fmu_src.core.stack import Controller, ControllerState
+from fmu_src.core.stack import Controller
+from fmu_src.core.state import ControllerState
 from fmu_src.core.svf import StateVariableFilter
 from plant_model import flexible_joint as fj
 

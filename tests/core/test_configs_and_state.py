@@ -8,7 +8,8 @@ import pytest
 from fmu_src.core.configs import paper_config
 from fmu_src.core.config_file import default_config
 from fmu_src.core.errors import ConfigError, ControllerError
-from fmu_src.core.stack import Controller, ControllerState
+from fmu_src.core.stack import Controller
+from fmu_src.core.state import ControllerState
 from fmu_src.core.structure import Identified, Known, PlantStructure
 from fmu_src.core.anfis import AnfisSpec, MembershipSet
 from plant_model import flexible_joint as fj
@@ -83,6 +84,36 @@ def test_state_copy_and_bytes_round_trip_continue_identically():
     assert np.array_equal(s.P[0], restored.P[0]) and np.array_equal(s.theta[0], restored.theta[0])
     with pytest.raises(ValueError, match="not a serialised controller state"):
         ControllerState.from_bytes(b"garbage")
+
+
+def test_every_state_field_survives_copy_and_bytes_and_a_copy_shares_no_array():
+    """The fields are declared once (ControllerState); copy and the codec walk all of them."""
+    from dataclasses import fields
+
+    ctrl = Controller(default_config().with_parameters({"commissioning_time": 3.0, "settle_time": 1.0}))
+    s = ctrl.initial_state()
+    _drive(ctrl, s, np.full(4, 0.01), 320)
+    s.missing, s.frozen, s.freeze_yd, s.id_quiet, s.level = 2, 3, 0.25, 4, 1   # non-defaults
+    for other in (s.copy(), ControllerState.from_bytes(s.to_bytes())):
+        for f in fields(ControllerState):
+            a, b = getattr(s, f.name), getattr(other, f.name)
+            if isinstance(a, list):
+                assert len(a) == len(b) and all(np.array_equal(x, y, equal_nan=True) and x is not y
+                                                for x, y in zip(a, b)), f.name
+            elif isinstance(a, np.ndarray):
+                assert a.shape == b.shape and np.array_equal(a, b, equal_nan=True), f.name
+                assert not np.shares_memory(a, b), f.name
+            else:
+                assert type(a) is type(b) and (a == b or (a != a and b != b)), f.name
+    missing_field = ControllerState.from_bytes  # a blob without one field is refused by name
+    blob = s.to_bytes()
+    import io
+    z = dict(np.load(io.BytesIO(blob)))
+    del z["hist"]
+    buf = io.BytesIO()
+    np.savez(buf, **z)
+    with pytest.raises(ValueError, match="not a serialised controller state.*hist"):
+        missing_field(buf.getvalue())
 
 
 def test_infinite_measurement_is_refused_and_state_untouched():
