@@ -7,7 +7,8 @@ Each FMU is staged in a temporary directory and contains, under ``resources/``:
   pythonfmu imports the slave by that name, and two FMUs whose modules share a name collide in one
   process (the second gets the first one's cached module);
 * the project packages the slave needs, copied from this repository (``plant_model/``, and from
-  ``fmu_src/`` only ``fmi_support.py`` and ``native.py`` for the plants; the whole of ``fmu_src/``
+  ``fmu_src/`` only the FMI layer, ``native.py`` and the RK4 step (``PLANT_FMU_SUPPORT``) for the
+  plants; the whole of ``fmu_src/``
   for the controller).
   Both FMUs carry a package named ``fmu_src``; the entry module imports its own FMU's copies and
   keeps them under private names, whatever same-named modules the process holds (another FMU's, or
@@ -44,6 +45,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+# what the plant FMUs bundle of fmu_src/: the FMI layer, the C loader and the shared RK4 step
+PLANT_FMU_SUPPORT = ("fmu_src/fmi_support.py", "fmu_src/native.py", "fmu_src/core/__init__.py",
+                     "fmu_src/core/rk4.py", "fmu_src/core/rk4.h")
 
 __all__ = ["FMU_SPECS", "FmuSpec", "build_fmus", "build_fmu", "build_config_controller",
            "config_controller_spec"]
@@ -86,7 +90,7 @@ FMU_SPECS: dict[str, FmuSpec] = {
         model="FlexibleJointPlant",
         module="nfbc_plant_fmu",
         target="plant_model.plant_fmu",
-        sources=("plant_model", "fmu_src/fmi_support.py", "fmu_src/native.py"),
+        sources=("plant_model", *PLANT_FMU_SUPPORT),
         requirements=("numpy",),
     ),
     # The controller FMU: fmu_src/controller_fmu.py defines NeuroFuzzyController on top of
@@ -103,7 +107,7 @@ FMU_SPECS: dict[str, FmuSpec] = {
         model="DcMotorArm",
         module="nfbc_dc_motor_fmu",
         target="plant_model.dc_motor_fmu",
-        sources=("plant_model", "fmu_src/fmi_support.py", "fmu_src/native.py"),
+        sources=("plant_model", *PLANT_FMU_SUPPORT),
         requirements=("numpy",),
     ),
     # Baselines with the controller's y -> u interface (docs/baselines.md).

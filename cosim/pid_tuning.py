@@ -37,6 +37,7 @@ import numpy as np
 from fmu_src.core.config_file import default_config
 from fmu_src.core.pid import TUNED, PidController, PidGains, pid_step
 from fmu_src.core.reference import Reference
+from fmu_src.core.rk4 import rk4_step
 from plant_model import dc_motor_arm as dc
 from plant_model import flexible_joint as fj
 
@@ -74,11 +75,7 @@ def batch_plant_step(plant: str, x, u, h: float, p, substeps: int):
         return derivatives(x, u, p, sin=np.sin)
     dt = h / substeps
     for _ in range(substeps):
-        k1 = f(x, u, p)
-        k2 = f(x + 0.5 * dt * k1, u, p)
-        k3 = f(x + 0.5 * dt * k2, u, p)
-        k4 = f(x + dt * k3, u, p)
-        x = x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        x = rk4_step(lambda _c, x: f(x, u, p), x, dt)
     return x
 
 

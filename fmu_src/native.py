@@ -34,6 +34,7 @@ from __future__ import annotations
 import ctypes
 import hashlib
 import os
+import re
 import shutil
 import subprocess
 import tempfile
@@ -74,15 +75,24 @@ def build_flags() -> tuple[str, ...]:
 
 def build_id(source: Path, flags: tuple[str, ...] | None = None) -> str:
     """The id a library of ``source`` built with ``flags`` (default :func:`build_flags`) carries:
-    the first 16 hex digits of the sha256 of the source and the flags.
+    the first 16 hex digits of the sha256 of the source, of the project headers it includes
+    (``#include "..."``, relative to the source, e.g. the shared ``fmu_src/core/rk4.h``) and of the
+    flags.
 
     Raises
     ------
     OSError
-        The source cannot be read.
+        The source or a header it includes cannot be read.
     """
     flags = build_flags() if flags is None else tuple(flags)
-    return hashlib.sha256(Path(source).read_bytes() + " ".join(flags).encode()).hexdigest()[:16]
+    source = Path(source)
+    text = source.read_bytes()
+    headers = b"".join((source.parent / name.decode()).read_bytes()
+                       for name in _LOCAL_INCLUDE.findall(text))
+    return hashlib.sha256(text + headers + " ".join(flags).encode()).hexdigest()[:16]
+
+
+_LOCAL_INCLUDE = re.compile(rb'^[ \t]*#[ \t]*include[ \t]*"([^"]+)"', re.M)
 
 
 def cache_path(source: Path) -> Path:

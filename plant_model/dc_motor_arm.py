@@ -32,6 +32,8 @@ from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
+from fmu_src.core.rk4 import rk4_step
+
 from . import _native
 
 __all__ = ["DcMotorArmParams", "derivatives", "step", "step_python", "to_normal_form",
@@ -113,11 +115,7 @@ def step_python(x, u: float, h: float, p: DcMotorArmParams, substeps: int = 10) 
         raise ValueError(f"plant state {x!r} or input u={u!r} is not finite")
     dt = h / substeps
     for _ in range(substeps):
-        k1 = derivatives(x, u, p)
-        k2 = derivatives(x + 0.5 * dt * k1, u, p)
-        k3 = derivatives(x + 0.5 * dt * k2, u, p)
-        k4 = derivatives(x + dt * k3, u, p)
-        x = x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        x = rk4_step(lambda _c, x: derivatives(x, u, p), x, dt)
     return x
 
 

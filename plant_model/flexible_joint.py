@@ -38,6 +38,8 @@ from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
+from fmu_src.core.rk4 import rk4_step
+
 from . import _native
 
 __all__ = ["FlexibleJointParams", "derivatives", "step", "step_python", "true_functions"]
@@ -181,30 +183,23 @@ def step_python(x, u: float, h: float, p: FlexibleJointParams,
                 substeps: int = 20) -> np.ndarray:
     """The reference of :func:`step` in Python (same arguments, results and errors)."""
     x = _checked(x, u, h, substeps)
-    # The arithmetic of derivatives(), on plain floats (bit-identical, without per-call arrays).
+    # The arithmetic of derivatives() on plain floats per stage (bit-identical with it and _plant.c).
     k, d, r = p.k, p.d, p.r
     grav = (p.m_l * p.a + p.m_p * p.b) * p.g
     c2, kr, dr, M = p.c_l + d, k / r, d / r, p.M
     kr2, c4, J = k / r**2, p.c_m + d / r**2, p.J_eq
     sin = math.sin
 
-    def f(x1, x2, x3, x4):
-        return (x2, (-k * x1 - grav * sin(x1) - c2 * x2 + kr * x3 + dr * x4) / M,
-                x4, (kr * x1 + dr * x2 - kr2 * x3 - c4 * x4 + u) / J)
+    def f(_c, x):
+        x1, x2, x3, x4 = x.tolist()
+        return np.array((x2, (-k * x1 - grav * sin(x1) - c2 * x2 + kr * x3 + dr * x4) / M,
+                         x4, (kr * x1 + dr * x2 - kr2 * x3 - c4 * x4 + u) / J))
 
-    x1, x2, x3, x4 = (float(v) for v in x)
+    x = np.array(x, dtype=float)
     dt = h / substeps
-    half, sixth = 0.5 * dt, dt / 6.0
     for _ in range(substeps):
-        a1, a2, a3, a4 = f(x1, x2, x3, x4)
-        b1, b2, b3, b4 = f(x1 + half * a1, x2 + half * a2, x3 + half * a3, x4 + half * a4)
-        c1, c2_, c3, c4_ = f(x1 + half * b1, x2 + half * b2, x3 + half * b3, x4 + half * b4)
-        d1, d2, d3, d4 = f(x1 + dt * c1, x2 + dt * c2_, x3 + dt * c3, x4 + dt * c4_)
-        x1 = x1 + sixth * (a1 + 2.0 * b1 + 2.0 * c1 + d1)
-        x2 = x2 + sixth * (a2 + 2.0 * b2 + 2.0 * c2_ + d2)
-        x3 = x3 + sixth * (a3 + 2.0 * b3 + 2.0 * c3 + d3)
-        x4 = x4 + sixth * (a4 + 2.0 * b4 + 2.0 * c4_ + d4)
-    return np.array([x1, x2, x3, x4])
+        x = rk4_step(f, x, dt)
+    return x
 
 
 _STEP = _native.CompiledStep("nfbc_flexible_joint_step", 4, _coefficients, step_python)

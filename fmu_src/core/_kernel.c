@@ -22,7 +22,10 @@
 #include <string.h>
 #include <time.h>
 
+#include "rk4.h"
+
 #define MAXN 16          /* states, premises, consequents, reference order, VSC weights */
+_Static_assert(MAXN <= NFBC_RK4_MAXN, "the observer's state fits one RK4 step (rk4.h)");
 #define MAXR 256         /* rules of one network, and memberships of one network in all */
 #define MAXP 64          /* identified parameters of the one-call step */
 #define MAXV (2 * MAXN + 2)  /* the affine forms' variables: x_hat (m), y_d..y_d^(m), 1 */
@@ -368,45 +371,57 @@ static int observer_rhs(const model_t *md, const double *xe, double y, double u,
     return 0;
 }
 
+/* The observer's right-hand side at an RK4 stage (rk4.h): y interpolated linearly over the
+ * sub-step, y0 at its start, y0 + c dy at the stage's node c. */
+typedef struct {
+    const model_t *md;
+    const double *theta;
+    double y0, dy, u;
+    int open_loop;
+} observer_stage_t;
+
+static int observer_stage(void *ctx, double c, const double *x, double *dx)
+{
+    const observer_stage_t *o = ctx;
+    return observer_rhs(o->md, x, c == 0.0 ? o->y0 : o->y0 + c * o->dy, o->u, o->theta, dx,
+                        o->open_loop);
+}
+
 static int observer_advance(const model_t *md, const double *theta, double *xe, double y_prev,
                             double y_now, double u, double T, int nsub, int open_loop)
 {
     int n = md->n;
     double dt = T / nsub, dy = (y_now - y_prev) / nsub;
-    double k1[MAXN], k2[MAXN], k3[MAXN], k4[MAXN], xa[MAXN];
+    observer_stage_t o = {md, theta, 0.0, dy, u, open_loop};
     for (int s = 0; s < nsub; ++s) {
-        double y0 = y_prev + s * dy;
-        if (observer_rhs(md, xe, y0, u, theta, k1, open_loop)) return 1;
-        for (int i = 0; i < n; ++i) xa[i] = xe[i] + 0.5 * dt * k1[i];
-        if (observer_rhs(md, xa, y0 + 0.5 * dy, u, theta, k2, open_loop)) return 1;
-        for (int i = 0; i < n; ++i) xa[i] = xe[i] + 0.5 * dt * k2[i];
-        if (observer_rhs(md, xa, y0 + 0.5 * dy, u, theta, k3, open_loop)) return 1;
-        for (int i = 0; i < n; ++i) xa[i] = xe[i] + dt * k3[i];
-        if (observer_rhs(md, xa, y0 + dy, u, theta, k4, open_loop)) return 1;
-        for (int i = 0; i < n; ++i)
-            xe[i] += (dt / 6.0) * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
+        o.y0 = y_prev + s * dy;
+        if (nfbc_rk4_step(observer_stage, &o, n, xe, dt)) return 1;
     }
     for (int i = 0; i < n; ++i) if (!isfinite(xe[i])) return 2;
     return 0;
 }
 
+/* The identified system's right-hand side F_hat(x, u) with u held (rk4.h). */
+typedef struct {
+    const model_t *md;
+    const double *theta;
+    double u;
+} model_stage_t;
+
+static int model_stage(void *ctx, double c, const double *x, double *dx)
+{
+    const model_stage_t *s = ctx;
+    (void)c;
+    return model_F(s->md, x, s->u, s->theta, dx);
+}
+
 static int model_advance(const model_t *md, const double *theta, double *xi, double u, double T,
                          int nsub)
 {
-    int m = md->m;
     double dt = T / nsub;
-    double k1[MAXN], k2[MAXN], k3[MAXN], k4[MAXN], xa[MAXN];
-    for (int s = 0; s < nsub; ++s) {
-        if (model_F(md, xi, u, theta, k1)) return 1;
-        for (int i = 0; i < m; ++i) xa[i] = xi[i] + 0.5 * dt * k1[i];
-        if (model_F(md, xa, u, theta, k2)) return 1;
-        for (int i = 0; i < m; ++i) xa[i] = xi[i] + 0.5 * dt * k2[i];
-        if (model_F(md, xa, u, theta, k3)) return 1;
-        for (int i = 0; i < m; ++i) xa[i] = xi[i] + dt * k3[i];
-        if (model_F(md, xa, u, theta, k4)) return 1;
-        for (int i = 0; i < m; ++i)
-            xi[i] += (dt / 6.0) * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
-    }
+    model_stage_t st = {md, theta, u};
+    for (int s = 0; s < nsub; ++s)
+        if (nfbc_rk4_step(model_stage, &st, md->m, xi, dt)) return 1;
     return 0;
 }
 

@@ -11,6 +11,7 @@ import numpy as np
 from .errors import ControllerError
 from .kernel import FastStep, KernelModel
 from .rls import rls_update
+from .rk4 import rk4_step
 from .state import PHASE_COMMISSIONING, PHASE_TRACKING, ControllerState
 from .structure import Known
 
@@ -110,11 +111,7 @@ class Estimation:
         dt = self.config.T / nsub
         try:
             for _ in range(nsub):
-                k1 = F(xi, u)
-                k2 = F(xi + 0.5 * dt * k1, u)
-                k3 = F(xi + 0.5 * dt * k2, u)
-                k4 = F(xi + dt * k3, u)
-                xi = xi + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+                xi = rk4_step(lambda _c, x: F(x, u), xi, dt)
         except ControllerError:
             xi = np.full(self.m, np.nan)
         s.xi = xi if np.all(np.abs(xi) < 1e6) else np.full(self.m, np.nan)

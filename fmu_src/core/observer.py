@@ -37,6 +37,7 @@ import numpy as np
 
 from .errors import ConfigError, ControllerError, check
 from .limits import check_count
+from .rk4 import rk4_step
 
 __all__ = ["Observer", "hurwitz_roots"]
 
@@ -161,10 +162,9 @@ class Observer:
         dy = (y_now - y_prev) / n_sub
         for s in range(n_sub):
             y0 = y_prev + s * dy
-            k1 = self.rhs(xe, y0, u, F, grad_F1, open_loop)
-            k2 = self.rhs(xe + 0.5 * dt * k1, y0 + 0.5 * dy, u, F, grad_F1, open_loop)
-            k3 = self.rhs(xe + 0.5 * dt * k2, y0 + 0.5 * dy, u, F, grad_F1, open_loop)
-            k4 = self.rhs(xe + dt * k3, y0 + dy, u, F, grad_F1, open_loop)
-            xe += (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+            def rhs(c, x, y0=y0):   # y interpolated: y0 at the stage node 0, y0 + c dy after
+                return self.rhs(x, y0 if c == 0.0 else y0 + c * dy, u, F, grad_F1, open_loop)
+            xe[:] = rk4_step(rhs, xe, dt)
         if not np.all(np.isfinite(xe)):
             raise ControllerError(f"observer state became non-finite: {xe!r}")

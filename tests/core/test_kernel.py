@@ -10,7 +10,8 @@ from fmu_src.core import kernel
 from fmu_src.core.config_file import default_config
 from fmu_src.core.config_file import load_config
 from fmu_src.core.config_file import DEFAULT_CONFIG_FILE
-from fmu_src.core.stack import Controller, ControllerState
+from fmu_src.core.stack import Controller
+from fmu_src.core.state import ControllerState
 
 REFERENCE = np.load(__import__("pathlib").Path(__file__).with_name("data") / "reference_trajectories.npz")
 
@@ -388,6 +389,7 @@ def test_the_kernel_of_an_older_source_is_refused(tmp_path, monkeypatch):
     monkeypatch.delenv("NFBC_SANITIZE", raising=False)   # the loader's own fall back to None
     old_src = tmp_path / "_kernel.c"
     old_src.write_text(kernel._SRC.read_text() + "\n/* an older revision */\n")
+    (tmp_path / "rk4.h").write_text((kernel._SRC.parent / "rk4.h").read_text())   # its header
     stale = native.compile_to(old_src, tmp_path / "_kernel.so")
     fresh = native.load(kernel._SRC, stale)
     assert fresh is not None and Path(fresh._name) != stale
