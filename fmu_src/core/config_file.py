@@ -39,9 +39,10 @@ from math import comb
 from pathlib import Path
 
 from .anfis import AnfisSpec, MembershipSet
-from .configs import VECTORS, ControllerConfig
+from .configs import ControllerConfig
 from .errors import ConfigError
 from .limits import check_count
+from .parameters import VECTORS
 from .structure import Identified, Known, PlantStructure
 
 __all__ = ["DEFAULT_CONFIG_FILE", "default_config", "load_config", "parse_config"]

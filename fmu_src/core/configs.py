@@ -12,26 +12,25 @@
     commissioning phase and an extended observer state. Every deviation is listed in docs/design.md.
 
 Flat parameters (the FMU's variables) are produced by :meth:`ControllerConfig.parameters` and read
-back by :meth:`ControllerConfig.with_parameters`; vectors become ``name[i]`` (1-based), identified
-functions contribute ``f4.prior``, ``g4.lower``, ``f4.c[1,2]`` (premise input 1, function 2) ...
+back by :meth:`ControllerConfig.with_parameters`, both through the one codec of
+:mod:`fmu_src.core.parameters`.
 """
 from __future__ import annotations
 
 import functools
 import math
-import re
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass
 
 from .anfis import AnfisSpec, MembershipSet
-from .errors import ConfigError, check
+from .errors import check
 from .limits import check_count, check_size
+from .parameters import VECTORS, decode, encode
 from .rls import FORGETTING
 from .structure import Identified, Known, PlantStructure
 
 __all__ = ["ControllerConfig", "PerSample", "paper_config", "flexible_joint_physical",
-           "INTEGER_PARAMETERS", "T_REF", "VECTORS"]
+           "INTEGER_PARAMETERS", "T_REF"]
 
-VECTORS = ("L", "c", "mu", "Gamma", "sigma", "g_U")
 # the integer parameters (FMU Integer variables), each bounded by limits.BOUNDS[name]
 INTEGER_PARAMETERS = ("observer_substeps", "max_missing", "id_recover", "ref_order", "excitation_n",
                       "excitation_seed")
@@ -291,33 +290,9 @@ class ControllerConfig:
             observer_substeps=max(1, int(math.ceil(self.observer_substeps * q - 1e-9))))
 
     def parameters(self) -> dict:
-        """Flat ``{name: value}`` of every scalar design parameter (FMU variable names)."""
-        out = {}
-        for f in fields(self):
-            if f.name in ("name", "structure", "vsc_steps", "vsc_weights"):
-                continue
-            v = getattr(self, f.name)
-            if f.name in VECTORS:
-                for i, x in enumerate(v, 1):
-                    out[f"{f.name}[{i}]"] = float(x)
-            elif f.name == "x0":
-                continue
-            else:
-                out[f.name] = v
-        for kind, i in self.structure.identified():
-            fn = getattr(self.structure, kind)[i - 1]
-            key = f"{kind}{i}"
-            out[f"{key}.prior"] = fn.prior
-            if math.isfinite(fn.lower):
-                out[f"{key}.lower"] = fn.lower
-            if math.isfinite(fn.upper):
-                out[f"{key}.upper"] = fn.upper
-            for l, ms in enumerate(fn.anfis.premises, 1):
-                for j in range(ms.size):
-                    out[f"{key}.c[{l},{j + 1}]"] = ms.centers[j]
-                    out[f"{key}.a[{l},{j + 1}]"] = ms.widths[j]
-                    out[f"{key}.b[{l},{j + 1}]"] = ms.exponents[j]
-        return out
+        """Flat ``{name: value}`` of every scalar design parameter (FMU variable names; the codec
+        :mod:`fmu_src.core.parameters`)."""
+        return encode(self)
 
     @property
     def tunable(self) -> frozenset:
@@ -329,101 +304,9 @@ class ControllerConfig:
         return frozenset(names)
 
     def with_parameters(self, values: dict) -> "ControllerConfig":
-        """A validated copy with flat parameters changed; unknown names are refused."""
-        if not values:
-            return self
-        known = self.parameters()
-        for name in values:
-            if name not in known:
-                raise ConfigError(f"{name}: unknown controller parameter "
-                                  f"(known: {', '.join(sorted(known)[:12])}, ...)")
-        top, vec, struct = {}, {}, {}
-        for name, v in values.items():
-            mv = re.fullmatch(r"(\w+)\[(\d+)\]", name)
-            if "." in name:
-                struct[name] = v
-            elif mv and mv.group(1) in VECTORS:
-                vec.setdefault(mv.group(1), {})[int(mv.group(2))] = v
-            else:
-                top[name] = _coerce(name, v, type(known[name]))
-        for vname, entries in vec.items():
-            cur = list(getattr(self, vname))
-            for i, v in entries.items():
-                cur[i - 1] = _coerce(f"{vname}[{i}]", v, float)
-            top[vname] = tuple(cur)
-        structure = self.structure
-        if struct:
-            structure = _structure_with(structure, struct)
-        try:
-            return replace(self, structure=structure, **top)
-        except TypeError as exc:
-            raise ConfigError(str(exc)) from None
-
-
-def _coerce(name, v, typ):
-    if typ is bool:
-        if isinstance(v, str):
-            check(v.lower() in ("true", "false", "1", "0"), name, v, "must be a boolean")
-            return v.lower() in ("true", "1")
-        return bool(v)
-    if typ is int:
-        check(float(v) == int(float(v)), name, v, "must be an integer")
-        return int(float(v))
-    if typ is float:
-        try:
-            return float(v)
-        except (TypeError, ValueError):
-            raise ConfigError(f"{name}={v!r}: must be a real number") from None
-    return v
-
-
-def _structure_with(structure: PlantStructure, values: dict) -> PlantStructure:
-    f, g = list(structure.f), list(structure.g)
-    together: dict[tuple[str, int], dict] = {}     # prior and bounds of one function change at once
-    for name, v in values.items():
-        mt = re.fullmatch(r"([fg])(\d+)\.(prior|lower|upper)", name)
-        if mt:
-            together.setdefault((mt.group(1), int(mt.group(2))), {})[mt.group(3)] = \
-                (name, _coerce(name, v, float))
-    for (kind, i), changes in together.items():
-        funcs = f if kind == "f" else g
-        try:
-            funcs[i - 1] = replace(funcs[i - 1], **{k: val for k, (_, val) in changes.items()})
-        except ConfigError as exc:
-            names = ", ".join(f"{n}={val!r}" for n, val in changes.values())
-            raise ConfigError(f"{names}: {str(exc).split(': ', 1)[-1]}") from None
-    for name, v in values.items():
-        mt = re.fullmatch(r"([fg])(\d+)\.(prior|lower|upper)", name)
-        if mt:
-            continue
-        mp = re.fullmatch(r"([fg])(\d+)\.([cab])\[(\d+),(\d+)\]", name)
-        kind, i = (mt or mp).group(1), int((mt or mp).group(2))
-        funcs = f if kind == "f" else g
-        fn = funcs[i - 1]
-        v = _coerce(name, v, float)
-        try:
-            funcs[i - 1] = _replace_function(fn, mt, mp, v)
-        except ConfigError as exc:
-            rule = str(exc).split(": ", 1)[-1]
-            raise ConfigError(f"{name}={v!r}: {rule}") from None
-    try:
-        return replace(structure, f=tuple(f), g=tuple(g))
-    except ConfigError as exc:
-        names = ", ".join(sorted(values))
-        raise ConfigError(f"{exc} (after setting {names})") from None
-
-
-def _replace_function(fn, mt, mp, v):
-    """``fn`` with one prior/bound (``mt`` match) or premise parameter (``mp`` match) set to ``v``."""
-    if mt:
-        return replace(fn, **{mt.group(3): v})
-    what, l, j = mp.group(3), int(mp.group(4)), int(mp.group(5))
-    attr = {"c": "centers", "a": "widths", "b": "exponents"}[what]
-    prem = list(fn.anfis.premises)
-    vals = list(getattr(prem[l - 1], attr))
-    vals[j - 1] = v
-    prem[l - 1] = replace(prem[l - 1], **{attr: tuple(vals)})
-    return replace(fn, anfis=replace(fn.anfis, premises=tuple(prem)))
+        """A validated copy with flat parameters changed; unknown names are refused (the codec
+        :mod:`fmu_src.core.parameters`)."""
+        return decode(self, values)
 
 
 # ---- the flexible-joint structures ------------------------------------------------------------
