@@ -80,7 +80,7 @@ class InstanceRegistry:
 def controller_state(inst) -> dict:
     """P, Theta and the observer state of the controller FMU, read through its serialised state."""
     from fmu_src.core.state import ControllerState
-    from fmu_src.fmi_support import decode_state
+    from fmu_src.fmi.state_codec import decode_state
 
     slave = inst.slave
     handle = slave.getFMUstate()

@@ -46,7 +46,7 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 # what the plant FMUs bundle of fmu_src/: the FMI layer, the C loader and the shared RK4 step
-PLANT_FMU_SUPPORT = ("fmu_src/fmi_support.py", "fmu_src/native.py", "fmu_src/core/__init__.py",
+PLANT_FMU_SUPPORT = ("fmu_src/fmi", "fmu_src/native.py", "fmu_src/core/__init__.py",
                      "fmu_src/core/rk4.py", "fmu_src/core/rk4.h")
 
 __all__ = ["FMU_SPECS", "FmuSpec", "build_fmus", "build_fmu", "build_config_controller",

@@ -879,7 +879,7 @@ def _check_sampled_controllers(ctx, sc, models, by_name, start, conns) -> int:
     the communication steps per sample period (``T / h``, 1 without such a controller).
 
     A sampled controller (an FMU with a fixed parameter ``T`` [s] and an output
-    ``tracking_start``: the project's controllers, fmu_src/sampling.py) takes samples at the
+    ``tracking_start``: the project's controllers, fmu_src/fmi/sampling.py) takes samples at the
     instants ``start_time + j T``. A fixed step must reach each of them, ``h = T / n``; a step that
     does not divide ``T`` is refused by the FMU at the first step passing an instant, and a step of
     ``n T`` runs it open loop (y interpolated, u held; it warns), which in a feedback loop diverges

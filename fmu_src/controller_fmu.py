@@ -2,7 +2,7 @@
 
 A thin wrapper of :class:`fmu_src.core.stack.Controller`, sampled with the period ``T`` (a fixed
 parameter, 0.01 s by default) on the master's clock: the sample instants are ``t0 + j T``, ``t0`` the
-start time of ``fmi2SetupExperiment`` (fmu_src.sampling). ``fmi2DoStep(t, h)`` at a sample instant
+start time of ``fmi2SetupExperiment`` (fmu_src.fmi.sampling). ``fmi2DoStep(t, h)`` at a sample instant
 takes the input ``y`` (and ``y_ref`` when ``ref_source = "external"``) as that sample's
 measurement; after the call the output ``u`` is the torque to hold from ``t`` until the next sample.
 A step starting between sample instants holds ``u``. So any communication step that reaches every
@@ -65,8 +65,8 @@ from .core.config_file import default_config
 from .core.limits import BOUNDS
 from .core.stack import Controller
 from .core.state import ControllerState
-from .fmi_support import ProjectSlave, tunable
-from .sampling import SampledSlave
+from .fmi.sampling import SampledSlave
+from .fmi.slave import ProjectSlave, tunable
 
 __all__ = ["NeuroFuzzyController"]
 

@@ -1,6 +1,6 @@
 """FMI 2.0 co-simulation slave of the PID baseline (:mod:`fmu_src.core.pid`), with the interface of
 the adaptive controller FMU: input ``y`` (and ``y_ref``), output ``u``, sampled with the period
-``T`` on the master's clock as the adaptive controller is (fmu_src.sampling: any communication
+``T`` on the master's clock as the adaptive controller is (fmu_src.fmi.sampling: any communication
 step reaching every sample instant, h = T/n or variable steps, gives the samples of h = T; a step
 of n T runs open loop with y interpolated between the communication points and u held, and one
 warning).
@@ -38,8 +38,8 @@ from .core.config_file import default_config
 from .core.limits import BOUNDS
 from .core.pid import TUNED, PidGains, PidState
 from .core.pid import PidController as PidCore
-from .fmi_support import ProjectSlave, tunable
-from .sampling import SampledSlave
+from .fmi.sampling import SampledSlave
+from .fmi.slave import ProjectSlave, tunable
 
 __all__ = ["PidController"]
 

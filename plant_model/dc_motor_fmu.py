@@ -32,7 +32,7 @@ from dataclasses import fields
 
 import numpy as np
 
-from fmu_src.fmi_support import tunable
+from fmu_src.fmi.slave import tunable
 from pythonfmu.enums import Fmi2Causality
 
 from .plant_slave import MAX_SUBSTEPS, PlantSlave

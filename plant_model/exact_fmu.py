@@ -34,7 +34,7 @@ from pythonfmu.enums import Fmi2Causality, Fmi2Variability
 from fmu_src.controller_fmu import NeuroFuzzyController, base_config
 from fmu_src.core.stack import Controller
 from fmu_src.core.structure import Known
-from fmu_src.fmi_support import tunable
+from fmu_src.fmi.slave import tunable
 
 from . import dc_motor_arm, flexible_joint, normal_form
 from .dc_motor_fmu import _PARAMETERS as _DC_PARAMETERS

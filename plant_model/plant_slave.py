@@ -18,7 +18,7 @@ import math
 
 import numpy as np
 
-from fmu_src.fmi_support import ProjectSlave
+from fmu_src.fmi.slave import ProjectSlave
 
 from .stepping import substeps_for
 

@@ -1,4 +1,4 @@
-"""fmu_src.fmi_support without an FMU: the serialised state format and the modelDescription."""
+"""The FMI layer (fmu_src/fmi/) without an FMU: the serialised state format and the modelDescription."""
 import math
 import pickle
 
@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from pythonfmu.enums import Fmi2Causality
 
-from fmu_src.fmi_support import ProjectSlave, decode_state, encode_state
+from fmu_src.fmi.slave import ProjectSlave
+from fmu_src.fmi.state_codec import decode_state, encode_state
 
 
 def test_state_round_trip_is_bit_identical_for_arrays_and_scalars():
@@ -135,7 +136,7 @@ def test_state_hooks_copy_arrays():
 
 
 def test_real_get_and_set_fast_path_keeps_pythonfmu_semantics():
-    from fmu_src.fmi_support import FmuError
+    from fmu_src.fmi.slave import FmuError
 
     slave = _Tiny(instance_name="t")
     gain, x1, x2 = 0, 1, 2  # value references in registration order
@@ -164,7 +165,7 @@ def test_real_get_and_set_fast_path_keeps_pythonfmu_semantics():
 
 
 def test_integer_get_fast_path_keeps_pythonfmu_semantics():
-    from fmu_src.fmi_support import FmuError
+    from fmu_src.fmi.slave import FmuError
 
     slave = _Tiny(instance_name="t")
     slave.count = 4

@@ -269,7 +269,7 @@ def test_two_instances_are_independent(instantiate):
 
 
 def test_fmu_runs_its_own_bundled_code_and_leaves_host_modules_alone(instantiate, unzipped):
-    import fmu_src.fmi_support as host_support
+    import fmu_src.fmi.slave as host_support
     import plant_model.flexible_joint as host_module
 
     path_before = list(sys.path)
@@ -277,7 +277,7 @@ def test_fmu_runs_its_own_bundled_code_and_leaves_host_modules_alone(instantiate
     inst.initialize()
     # The host's modules are untouched; the FMU's copies live under private names.
     assert sys.modules["plant_model.flexible_joint"] is host_module
-    assert sys.modules["fmu_src.fmi_support"] is host_support
+    assert sys.modules["fmu_src.fmi.slave"] is host_support
     entry = sys.modules["nfbc_plant_fmu"]
     directory, _ = unzipped["plant"]
     assert entry._MODULE.__file__.startswith(str(directory))

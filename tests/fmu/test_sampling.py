@@ -1,5 +1,5 @@
 """A sampled controller in any master: communication steps finer than, equal to or coarser than the
-sample period T, variable steps, and the master's clock (fmu_src/sampling.py, both controller FMUs
+sample period T, variable steps, and the master's clock (fmu_src/fmi/sampling.py, both controller FMUs
 under FMPy)."""
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import pytest
 from fmpy.fmi1 import FMICallException
 
 from fmu_src.core.config_file import default_config
-from fmu_src.sampling import SampleClock, StepPlan
+from fmu_src.fmi.sampling import SampleClock, StepPlan
 
 T = 0.01
 FMI2_WARNING, FMI2_DISCARD, FMI2_ERROR = 1, 2, 3

@@ -1,4 +1,4 @@
-"""FMI 2.0 plumbing shared by the project's pythonfmu 0.7.0 co-simulation slaves.
+"""The slave base of the project's pythonfmu 0.7.0 co-simulation slaves and its lifecycle.
 
 A slave derives from :class:`ProjectSlave`, registers its variables with :meth:`ProjectSlave.real`,
 :meth:`ProjectSlave.real_array`, :meth:`ProjectSlave.integer`, ... (units, descriptions and
@@ -56,149 +56,33 @@ sees them (fmi2Error, nothing changed). For pythonfmu's binary the slave checks 
 ``fmi2ExitInitializationMode`` once initialised or terminated (without ``fmi2Reset``, which
 re-creates the slave) raises, instead of silently re-initialising the state.
 
-The serialised state is a pickle restricted to built-in types (numpy arrays are encoded as dtype,
-shape and raw bytes), so that deserialising bytes cannot execute code or depend on which copy of a
-project package the process has imported.
+The serialised state is :mod:`fmu_src.fmi.state_codec`'s (a pickle restricted to built-in types);
+the modelDescription is completed by :mod:`fmu_src.fmi.model_description`.
 """
 from __future__ import annotations
 
 import copy
 import ctypes
 import functools
-import io
 import math
-import pickle
-from dataclasses import dataclass
 from typing import Any, Callable, ClassVar, Sequence
-from xml.etree.ElementTree import Element, SubElement
+from xml.etree.ElementTree import Element
 
-import numpy as np
 from pythonfmu import Fmi2Slave
 from pythonfmu.default_experiment import DefaultExperiment
-from pythonfmu.enums import Fmi2Causality, Fmi2Initial, Fmi2Status, Fmi2Variability
+from pythonfmu.enums import Fmi2Causality, Fmi2Status, Fmi2Variability
 from pythonfmu.variables import Boolean, Integer, Real, String
 
-__all__ = ["UNITS", "ProjectSlave", "FmuError", "encode_state", "decode_state", "tunable"]
+from .model_description import VarInfo, complete
+from .state_codec import decode_state, encode_state
+from .units import UNITS
 
-# SI base-unit exponents of every unit the project's FMUs use (FMI 2.0 section 2.2.2).
-UNITS: dict[str, dict[str, int]] = {
-    "s": {"s": 1},
-    "1/s": {"s": -1},
-    "1/s2": {"s": -2},
-    "m": {"m": 1},
-    "kg": {"kg": 1},
-    "kg.m2": {"kg": 1, "m": 2},
-    "m/s2": {"m": 1, "s": -2},
-    "rad": {"rad": 1},
-    "rad/s": {"rad": 1, "s": -1},
-    "rad/s2": {"rad": 1, "s": -2},
-    "rad/s3": {"rad": 1, "s": -3},
-    "rad/s4": {"rad": 1, "s": -4},
-    "N.m": {"kg": 1, "m": 2, "s": -2},
-    "N.m/rad": {"kg": 1, "m": 2, "s": -2, "rad": -1},
-    "N.m.s/rad": {"kg": 1, "m": 2, "s": -1, "rad": -1},
-    "rad/(N.m.s2)": {"rad": 1, "kg": -1, "m": -2},
-    "rad/(N.m.s4)": {"rad": 1, "kg": -1, "m": -2, "s": -2},
-}
-
-_STATE_MAGIC = b"NFBC-FMU-STATE\x00"
-_STATE_FORMAT = 1
+__all__ = ["ProjectSlave", "FmuError", "tunable"]
 
 
 class FmuError(RuntimeError):
     """Raised out of a slave callback after logging (reported to the host as fmi2Error; as
     fmi2Fatal by pythonfmu's binary)."""
-
-
-@dataclass(frozen=True)
-class _VarInfo:
-    unit: str | None
-    min: float | None
-    max: float | None
-    nominal: float | None
-    output_depends: tuple[str, ...] | None
-    initial_depends: tuple[str, ...] | None
-
-
-def _fmt(value) -> str:
-    """Shortest text that reads back to the same float, in xs:double spelling (INF, -INF, NaN)."""
-    value = float(value)
-    if math.isnan(value):
-        return "NaN"
-    if math.isinf(value):
-        return "INF" if value > 0 else "-INF"
-    return repr(value)
-
-
-# ---------------------------------------------------------------------------------------------
-# State serialisation
-# ---------------------------------------------------------------------------------------------
-
-def _to_plain(obj, path="state"):
-    """Copy of ``obj`` with numpy arrays replaced by tagged tuples; rejects anything not plain data."""
-    if isinstance(obj, np.generic):  # before the built-in types: np.float64 is a float
-        return obj.item()
-    if obj is None or isinstance(obj, (bool, int, float, complex, str, bytes)):
-        return obj
-    if isinstance(obj, np.ndarray):
-        if obj.dtype.hasobject:
-            raise TypeError(f"{path}: object arrays cannot be serialised")
-        a = np.ascontiguousarray(obj)
-        return ("__ndarray__", a.dtype.str, a.shape, a.tobytes())
-    if isinstance(obj, dict):
-        out = {}
-        for k, v in obj.items():
-            if not isinstance(k, str):
-                raise TypeError(f"{path}: keys must be str, got {k!r}")
-            out[k] = _to_plain(v, f"{path}[{k!r}]")
-        return out
-    if isinstance(obj, (list, tuple)):
-        items = [_to_plain(v, f"{path}[{i}]") for i, v in enumerate(obj)]
-        return ("__tuple__", items) if isinstance(obj, tuple) else items
-    raise TypeError(f"{path}: {type(obj).__name__} is not plain data (numbers, str, bytes, "
-                    "numpy arrays, lists, tuples, dicts); convert it in capture_state()")
-
-
-def _from_plain(obj):
-    if isinstance(obj, tuple):
-        if len(obj) == 4 and obj[0] == "__ndarray__":
-            _, dtype, shape, data = obj
-            return np.frombuffer(data, dtype=np.dtype(dtype)).reshape(shape).copy()
-        if len(obj) == 2 and obj[0] == "__tuple__":
-            return tuple(_from_plain(v) for v in obj[1])
-        raise ValueError("unknown tagged value in serialised state")
-    if isinstance(obj, list):
-        return [_from_plain(v) for v in obj]
-    if isinstance(obj, dict):
-        return {k: _from_plain(v) for k, v in obj.items()}
-    return obj
-
-
-class _PlainUnpickler(pickle.Unpickler):
-    def find_class(self, module, name):
-        if module == "builtins" and name == "complex":
-            return complex
-        raise pickle.UnpicklingError(f"serialised FMU state refers to {module}.{name}: not allowed")
-
-
-def encode_state(state: dict[str, Any]) -> bytes:
-    """Serialise a captured state (plain data and numpy arrays) to bytes."""
-    payload = pickle.dumps((_STATE_FORMAT, _to_plain(state)), protocol=pickle.HIGHEST_PROTOCOL)
-    return _STATE_MAGIC + payload
-
-
-def decode_state(data: bytes) -> dict[str, Any]:
-    """Inverse of :func:`encode_state`; raises ValueError on foreign or corrupt bytes."""
-    data = bytes(data)
-    if not data.startswith(_STATE_MAGIC):
-        raise ValueError("bytes are not a serialised state of this project's FMUs")
-    try:
-        version, plain = _PlainUnpickler(io.BytesIO(data[len(_STATE_MAGIC):])).load()
-    except Exception as exc:  # any corruption: truncated, wrong opcodes, ...
-        raise ValueError(f"corrupt serialised FMU state: {exc}") from None
-    if version != _STATE_FORMAT:
-        raise ValueError(f"serialised FMU state has format {version}, expected {_STATE_FORMAT}")
-    return _from_plain(plain)
 
 
 def _absorb_double_release(slave: Fmi2Slave) -> None:
@@ -218,10 +102,6 @@ def _absorb_double_release(slave: Fmi2Slave) -> None:
     except Exception:  # never let the safety net itself raise
         pass
 
-
-# ---------------------------------------------------------------------------------------------
-# The slave base class
-# ---------------------------------------------------------------------------------------------
 
 class ProjectSlave(Fmi2Slave):
     """Base of the project's FMI 2.0 co-simulation slaves (abstract: see the module docstring).
@@ -251,7 +131,7 @@ class ProjectSlave(Fmi2Slave):
         self._pythonfmu_binary = kwargs.get("fmi_binary") != "nfbc"
         start, stop, step = self.default_experiment_values
         self.default_experiment = DefaultExperiment(start_time=start, stop_time=stop, step_size=step)
-        self._info: dict[str, _VarInfo] = {}
+        self._info: dict[str, VarInfo] = {}
         self._access: tuple[dict, dict, dict] | None = None  # see _accessors
         self._initialized = False
         self._failure: str | None = None
@@ -303,7 +183,7 @@ class ProjectSlave(Fmi2Slave):
                              Fmi2Causality.local, Fmi2Causality.calculatedParameter):
             raise ValueError(f"variable {name}: unsupported causality {causality}")
         if unit is not None and unit not in UNITS and unit not in self.extra_units:
-            raise ValueError(f"variable {name}: unit {unit!r} is not defined in fmi_support.UNITS")
+            raise ValueError(f"variable {name}: unit {unit!r} is not defined in fmu_src.fmi.units.UNITS")
         attr = attr or name
         if getter is None:  # partials of the built-ins: no Python frame per call
             getter = functools.partial(getattr, self, attr)
@@ -315,7 +195,7 @@ class ProjectSlave(Fmi2Slave):
                   description=description, getter=getter, setter=setter)
         self.register_variable(var, nested=False)
         is_output = causality == Fmi2Causality.output
-        self._info[name] = _VarInfo(
+        self._info[name] = VarInfo(
             unit=unit, min=min, max=max, nominal=nominal,
             output_depends=tuple(depends or ()) if is_output else None,
             initial_depends=(tuple(initial_depends) if initial_depends is not None else None),
@@ -538,67 +418,12 @@ class ProjectSlave(Fmi2Slave):
         except Exception as exc:
             return {"error": f"fmi2DeSerializeFMUstate: {exc}"}
 
-    # -- modelDescription --------------------------------------------------------------------
+    # -- modelDescription (fmu_src/fmi/model_description.py) --------------------------------
     def to_xml(self, model_options: dict | None = None) -> Element:
         options = {**self.model_options, **(model_options or {}),
                    "canGetAndSetFMUstate": True, "canSerializeFMUstate": True}
-        root = super().to_xml(options)
-        variables = list(self.vars.values())
-        index = {v.name: i + 1 for i, v in enumerate(variables)}  # FMI 2.0: 1-based positions
-
-        used = sorted({info.unit for info in self._info.values() if info.unit})
-        units = Element("UnitDefinitions")
-        for name in used:
-            unit = SubElement(units, "Unit", name=name)
-            exponents = UNITS.get(name, self.extra_units.get(name))
-            if exponents:
-                SubElement(unit, "BaseUnit", {k: str(v) for k, v in exponents.items()})
-        position = list(root).index(root.find("CoSimulation")) + 1
-        if used:
-            root.insert(position, units)
-
-        for element, var in zip(root.find("ModelVariables"), variables):
-            info = self._info.get(var.name)
-            typed = element[0]
-            if info is not None:
-                if info.unit:
-                    typed.set("unit", info.unit)
-                for key in ("min", "max", "nominal"):
-                    value = getattr(info, key)
-                    if value is not None:
-                        typed.set(key, _fmt(value) if isinstance(var, Real) else str(int(value)))
-            if isinstance(var, Real) and typed.get("start") is not None:
-                typed.set("start", _fmt(var.start))
-
-        structure = root.find("ModelStructure")
-        for child in list(structure):
-            structure.remove(child)
-
-        def deps(names, owner):
-            for n in names:
-                if n not in index:
-                    raise ValueError(f"variable {owner}: dependency {n!r} is not a variable")
-            return " ".join(str(i) for i in sorted(index[n] for n in names))
-
-        outputs = [v for v in variables if v.causality == Fmi2Causality.output]
-        if outputs:
-            node = SubElement(structure, "Outputs")
-            for v in outputs:
-                SubElement(node, "Unknown", index=str(index[v.name]),
-                           dependencies=deps(self._info[v.name].output_depends or (), v.name))
-        initial_unknowns = [v for v in variables
-                            if (v.causality == Fmi2Causality.output
-                                and v.initial in (None, Fmi2Initial.calculated, Fmi2Initial.approx))
-                            or v.causality == Fmi2Causality.calculatedParameter]
-        if initial_unknowns:
-            node = SubElement(structure, "InitialUnknowns")
-            for v in initial_unknowns:
-                attrib = {"index": str(index[v.name])}
-                info = self._info.get(v.name)
-                if info is not None and info.initial_depends is not None:
-                    attrib["dependencies"] = deps(info.initial_depends, v.name)
-                SubElement(node, "Unknown", attrib)
-        return root
+        return complete(super().to_xml(options), list(self.vars.values()), self._info,
+                        self.extra_units)
 
 
 def tunable(flag: bool) -> Fmi2Variability:
