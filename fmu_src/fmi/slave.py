@@ -92,6 +92,10 @@ def _absorb_double_release(slave: Fmi2Slave) -> None:
     ``fmi2FreeInstance`` releases them again. Without these references a host that frees the instance
     after fmi2Fatal would free live objects (use after free). The cost is one leaked instance per fatal
     error. ``ctypes.pythonapi`` resolves to the interpreter that is running this code.
+
+    Still needed: every FMU ships pythonfmu 0.7.0's win64 binary (and a linux64 build with
+    ``NFBC_FMI_BINARY=pythonfmu`` uses its binary); the project's binary releases each object once
+    and is never given this (``_pythonfmu_binary`` is false under it).
     """
     try:
         incref = ctypes.pythonapi.Py_IncRef
@@ -330,6 +334,12 @@ class ProjectSlave(Fmi2Slave):
     def setup_experiment(self, start_time, stop_time=None, tolerance=None):
         self.time = float(start_time)
 
+    # Fast paths of get_real, get_integer and set_real: one dict of the getters (setters) per
+    # type instead of pythonfmu 0.7.0's loop over its variables with type checks. Kept because
+    # measured worth it (in-process, the two paths interleaved, min of 9 x 5000 calls, machine
+    # loaded): the plant's 11 outputs 11.8 us against 13.7 us, one Real 0.63 against 0.90 us,
+    # set_real of one input 0.51 against 0.98 us; the controller's get_integer 0.51 against
+    # 1.19 us: 20-60 % of each call, about 4 us per co-simulation step of the closed loop.
     def get_real(self, vrs):
         # Fast path: one dict of the Real getters. On any failure (unknown or non-Real reference,
         # a getter raising) the checked path runs the call again, which gives pythonfmu's result
