@@ -100,7 +100,7 @@ FMU_SPECS: dict[str, FmuSpec] = {
         module="nfbc_controller_fmu",
         target="fmu_src.controller_fmu",
         sources=("fmu_src",),
-        requirements=("numpy", "scipy"),
+        requirements=("numpy", "scipy", "msgspec"),
     ),
     # The m = 3 plant: a single-link arm on a DC motor (plant_model/dc_motor_fmu.py).
     "dc_motor": FmuSpec(
@@ -116,14 +116,14 @@ FMU_SPECS: dict[str, FmuSpec] = {
         module="nfbc_pid_fmu",
         target="fmu_src.pid_fmu",
         sources=("fmu_src",),
-        requirements=("numpy", "scipy"),
+        requirements=("numpy", "scipy", "msgspec"),
     ),
     "exact": FmuSpec(
         model="ExactModelController",
         module="nfbc_exact_fmu",
         target="plant_model.exact_fmu",
         sources=("fmu_src", "plant_model"),
-        requirements=("numpy", "scipy"),
+        requirements=("numpy", "scipy", "msgspec"),
     ),
 }
 

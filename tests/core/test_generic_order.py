@@ -65,6 +65,16 @@ def _base():
     (lambda d: d["parameters"].update(colour="red"), "parameters: unknown key(s) colour"),
     (lambda d: d["structure"].update(m=1), "structure.m=1: must be an integer in [2, 15]"),
     (lambda d: d["structure"].update(m=16), "structure.m=16: must be an integer in [2, 15]"),
+    # the tables' schema (msgspec): key path, value and rule
+    (lambda d: d["networks"]["alpha"].update(bogus=1),
+     "networks.alpha: unknown key(s) bogus (allowed: consequent_scales, consequent_signals, lower,"),
+    (lambda d: d["networks"]["alpha"].update(order=1.5), "networks.alpha.order=1.5: must be an integer"),
+    (lambda d: d["networks"]["alpha"]["premises"][0].update(centers=[0.0, "a"]),
+     "networks.alpha.premises[1].centers[2]='a': must be a number, got str"),
+    (lambda d: d["networks"]["alpha"]["premises"][0].pop("widths"),
+     "networks.alpha.premises[1]: missing widths"),
+    (lambda d: d.update(name=5), "name=5: must be a string, got int"),
+    (lambda d: d.pop("structure"), "configuration: missing [structure]"),
 ])
 def test_inconsistent_configurations_are_refused_with_the_reason(edit, needle):
     d = _base()
