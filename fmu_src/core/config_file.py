@@ -30,8 +30,9 @@ extended state)``. The tables' keys and types are validated by a schema (msgspec
 missing keys and wrong types are refused with the key path, the value and the rule), the rest by
 the same rules as :class:`ControllerConfig`.
 """
-from __future__ import annotations
-
+# No `from __future__ import annotations` here: msgspec resolves the structs' annotations, and
+# string annotations would be looked up in sys.modules under this module's name, which an FMU's
+# bundled copy is not registered under (cosim/build.py keeps it under a private name).
 import functools
 import math
 import re
