@@ -42,6 +42,14 @@
  * Every array the host passes is checked against its length argument (NULL with a nonzero length
  * is refused); every string copied is measured first; every value the slave returns is checked for
  * count and type before it is written to the host's memory.
+ *
+ * Why one file of about 2000 lines: it is one concern, the FMU's binary, compiled as one
+ * translation unit by cosim/fmi_binary.py and shipped as one library, with no Python symbol
+ * linked in. Its sections (text buffers; the Python API table reached through dlsym; python.cfg;
+ * starting the runtime; the instance, its calling-sequence table and logging; instantiation and
+ * the requirements check; the FMI functions by group) share the dlsym'd API table `py` and the
+ * Instance struct, which a split would have to declare in headers used by every part; kept
+ * static in one file, no symbol but the FMI functions is exported (-fvisibility=hidden).
  */
 #define _GNU_SOURCE
 #define PY_SSIZE_T_CLEAN

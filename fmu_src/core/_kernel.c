@@ -15,6 +15,13 @@
  * fixed capacity (MAXN, MAXR, MAXP) or comes with its length; every entry point checks every count
  * and index it is given against them before it reads or writes anything, and refuses (returns a
  * code; nfbc_step declines and the numpy path runs) when one is out of range.
+ *
+ * Why one file of about 1000 lines: it is one concern, the compiled twin of the controller's
+ * ordinary sample, built and loaded as one unit by fmu_src/native.py (one source, one build id,
+ * one library whose layout tables kernel.py checks). Its parts -- the declared layouts, the ANFIS,
+ * the observer and identified system (their RK4 step is the shared rk4.h), the RLS and the
+ * one-call step -- are sections below, each used only by the next; split into several
+ * translation units they would need headers re-declaring the layouts this file declares once.
  */
 #include <math.h>
 #include <stddef.h>
