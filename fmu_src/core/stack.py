@@ -21,8 +21,8 @@ This module builds the controller and runs the step's sequence; the stages are o
 mixed into :class:`Controller`: :mod:`.commissioning` (first sample, start of tracking),
 :mod:`.sensors` (missing and stuck samples, runaway estimates), :mod:`.estimation` (model,
 observer, identified system, RLS), :mod:`.restarts` (change detection and restart),
-:mod:`.outputs` (named outputs); the control law is :mod:`.backstepping`, the state
-:mod:`.state`.
+:mod:`.control` (reference and control law of a tracking sample), :mod:`.outputs` (named
+outputs); the control law itself is :mod:`.backstepping`, the state :mod:`.state`.
 """
 from __future__ import annotations
 
@@ -34,6 +34,7 @@ import numpy as np
 from .backstepping import Backstepping, BacksteppingGains
 from .commissioning import Commissioning
 from .configs import ControllerConfig
+from .control import Control
 from .errors import ControllerError, check
 from .estimation import Estimation
 from .excitation import AdaptiveExcitation, Excitation
@@ -54,7 +55,7 @@ __all__ = ["Controller"]
 ADAPTIVE_MIN_TIME = 4.0   # [s] of excitation below which adaptive commissioning is the fixed one
 
 
-class Controller(Commissioning, SensorChecks, Estimation, ChangeRestarts, Outputs):
+class Controller(Commissioning, SensorChecks, Estimation, ChangeRestarts, Control, Outputs):
     """Derived constants of a configuration, and the step function.
 
     Parameters
@@ -371,42 +372,12 @@ class Controller(Commissioning, SensorChecks, Estimation, ChangeRestarts, Output
             self._start_tracking(work)
         x = work.xe[:m]
         if t_idx < 0:
-            if self.adaptive is not None:
-                u = self.adaptive(work.comm, work.k, y, float(work.xe[1]), bridged)
-            else:
-                u = self.excitation(work.k * T) if work.k < self.n_excite else 0.0
-            out = None
+            u = self._excitation_u(work, y, bridged)
+            out = K_before = None
             self._sensor_check(work, y, 0.0, missing)
         else:
-            if cfg.ref_source == "external":
-                r = float("nan") if y_ref is None else float(y_ref)
-                if not math.isfinite(r):
-                    raise ControllerError(f"external reference y_ref={y_ref!r} is not finite")
-                if t_idx == 0:
-                    work.wr[:] = 0.0
-                    work.wr[0] = r
-            else:
-                r = self.reference.square(t_idx)
-            yd = self.reference.derivatives(work.wr, r)
-            self.reference.advance(work.wr, r)
-            sigma_comp = self.sigma_gain * work.xe[m] if cfg.extended else 0.0
-            fg = None
-            if self.kernel is not None:
-                fg = self.kernel.last(work.theta[0], x)
-            if self.exact is not None:
-                drift, gm = self.exact(x)
-                fg = (float(drift[m - 1]), float(gm))
-            K_before = work.K.copy()
-            out = self.backstepping.control(
-                x, sigma_comp, yd, {mdl.i: t for mdl, t in zip(self.models, work.theta)},
-                work.K, work.mem, work.cf, fg_last=fg)
-            u = out["u"]
-            if abs(u) > cfg.u_max:
-                work.K[:] = K_before          # anti-windup: the adaptive bounds hold while saturated
-            self._sensor_check(work, y, yd[0], missing)
-            work.diag[0] = yd[0]
-            work.diag[1:1 + m] = out["z"]
-            work.diag[1 + m:1 + 2 * m] = out["x_d"]
+            u, out, K_before, yd0 = self._control(work, y_ref, t_idx)
+            self._sensor_check(work, y, yd0, missing)
         if bridged:
             # the master holds the torque of the last measured sample over its whole step
             u = state.u
