@@ -1,0 +1,218 @@
+"""First-run figures of ``nfbc run`` (``make bench``): what a user waits for on a one-off run.
+
+Prints, in one run on one machine (medians over ``--repeat`` runs, interleaved so that drift in the
+machine's speed affects every case alike):
+
+cold (each run a new ``python -m cosim.cli run`` process, as a user types it):
+
+1. ``nfbc run paper-100s`` whole process, figures included;
+2. ``nfbc run paper-100s --no-figures`` whole process;
+3. the co-simulation wall of (2) (``summary.json`` ``wall_time_s``: loading, initialisation, 11,000
+   steps, recording) against the same in a new process on two pass-through FMUs doing the same
+   11,000 steps (recording y and u; and recording as many values of each type as paper-100s), the
+   ratio taken within each repetition;
+4. the figures alone: (1) - (2);
+
+warm (in this process, after a first run that unpacked the FMUs and imported their code):
+
+5. the co-simulation wall of paper-100s and of the y/u floor, and their ratio;
+6. ``cosim.engine.figures.make_figures`` on the run directory.
+
+Writes ``benchmarks/first_run.json`` and prints each figure beside the one measured by this script
+on the commit before the engine's rework (``benchmarks/first_run_before.json``), when present.
+Not a test: figures depend on the machine and its load (the 1-min load average is printed).
+
+    .venv/bin/python benchmarks/first_run.py [--repeat N] [--save-before]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(HERE))
+
+from bench import _build_passthrough, _floor_scenario, _scenario_copy  # noqa: E402
+
+BEFORE = HERE / "first_run_before.json"
+AFTER = HERE / "first_run.json"
+TARGETS = {"cold_run_figures_s": 1.5, "cold_run_no_figures_s": 0.9,
+           "ratio_cold_cosim_to_passthrough": 2.5}
+
+
+def _nfbc_run(scenario: Path, out: Path, figures: bool) -> dict:
+    """One ``nfbc run`` in a new interpreter: its whole wall and its summary's engine wall."""
+    cmd = [sys.executable, "-m", "cosim.cli", "run", str(scenario), "--out", str(out), "--quiet"]
+    if not figures:
+        cmd.append("--no-figures")
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise SystemExit(f"{' '.join(cmd)} failed ({proc.returncode}): {proc.stderr.strip()}")
+    summary = json.loads((out / "summary.json").read_text())
+    return {"wall_s": wall, "cosim_s": summary["wall_time_s"],
+            "figures": sorted(p.name for p in out.glob("*.png"))}
+
+
+def _in_process(scenario: str, root: Path, out: Path) -> float:
+    """Engine wall of one run in this process (``summary.json`` ``wall_time_s``)."""
+    try:
+        from cosim.engine.run import run
+    except ImportError:                      # the layout before cosim/engine/
+        from cosim.master import run
+    from cosim.scenario import bind, load_scenario
+
+    plan = bind(load_scenario(scenario, root=root))
+    outcome, summary = run(plan, out)
+    if outcome.status != "ok":
+        raise SystemExit(f"{scenario}: {outcome.message}")
+    return summary["wall_time_s"]
+
+
+def _make_figures():
+    try:
+        from cosim.engine.figures import make_figures
+    except ImportError:
+        from cosim.figures import make_figures
+    return make_figures
+
+
+def _stats(xs: list[float]) -> dict:
+    return {"median": statistics.median(xs), "min": min(xs), "max": max(xs), "runs": xs}
+
+
+def measure(repeat: int) -> dict:
+    from cosim.build import build_fmus
+
+    res: dict = {"machine": {"python": platform.python_version(), "cpus": os.cpu_count(),
+                             "load_avg_1min_start": os.getloadavg()[0]},
+                 "repeat": repeat}
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        root = tmp / "project"
+        (root / "dist").mkdir(parents=True)
+        build_fmus(root / "dist", ("plant", "controller"), package=False)
+        echo = _build_passthrough(tmp / "echo")
+        paper = _scenario_copy("paper-100s", root, tmp / "paper-100s.toml")
+        floor = _floor_scenario(tmp / "floor.toml", echo, False, root)
+        wide = _floor_scenario(tmp / "floor_wide.toml", echo, True, root)
+
+        cases = {"figures": (paper, True), "no_figures": (paper, False),
+                 "floor": (floor, False), "floor_wide": (wide, False)}
+        runs: dict[str, list[dict]] = {k: [] for k in cases}
+        for key, (scen, figs) in cases.items():      # unmeasured: warms the OS file cache
+            _nfbc_run(scen, tmp / f"warmup-{key}", figs)
+        for i in range(repeat):
+            for key, (scen, figs) in cases.items():
+                runs[key].append(_nfbc_run(scen, tmp / f"{key}-{i}", figs))
+        res["figures_drawn"] = runs["figures"][0]["figures"]
+        res["cold_run_figures_s"] = _stats([r["wall_s"] for r in runs["figures"]])
+        res["cold_run_no_figures_s"] = _stats([r["wall_s"] for r in runs["no_figures"]])
+        res["cold_figures_s"] = _stats([a["wall_s"] - b["wall_s"] for a, b in
+                                        zip(runs["figures"], runs["no_figures"])])
+        res["cold_cosim_s"] = _stats([r["cosim_s"] for r in runs["no_figures"]])
+        res["cold_floor_process_s"] = _stats([r["wall_s"] for r in runs["floor"]])
+        res["cold_floor_cosim_s"] = _stats([r["cosim_s"] for r in runs["floor"]])
+        res["cold_floor_wide_cosim_s"] = _stats([r["cosim_s"] for r in runs["floor_wide"]])
+        res["ratio_cold_cosim_to_passthrough"] = _stats(
+            [a["cosim_s"] / b["cosim_s"] for a, b in zip(runs["no_figures"], runs["floor"])])
+        res["ratio_cold_cosim_to_passthrough_same_traffic"] = _stats(
+            [a["cosim_s"] / b["cosim_s"] for a, b in zip(runs["no_figures"], runs["floor_wide"])])
+
+        # warm: this process, after a first run of each
+        warm_dir = tmp / "warm"
+        _in_process(str(paper), root, warm_dir / "first-paper")
+        _in_process(str(floor), root, warm_dir / "first-floor")
+        paper_w, floor_w, figs_w = [], [], []
+        make_figures = _make_figures()
+        for i in range(repeat):
+            paper_w.append(_in_process(str(paper), root, warm_dir / f"paper-{i}"))
+            floor_w.append(_in_process(str(floor), root, warm_dir / f"floor-{i}"))
+            t0 = time.perf_counter()
+            make_figures(warm_dir / f"paper-{i}")
+            figs_w.append(time.perf_counter() - t0)
+        res["warm_cosim_s"] = _stats(paper_w)
+        res["warm_floor_cosim_s"] = _stats(floor_w)
+        res["ratio_warm_cosim_to_passthrough"] = _stats([a / b for a, b in zip(paper_w, floor_w)])
+        res["warm_figures_s"] = _stats(figs_w)
+    res["machine"]["load_avg_1min_end"] = os.getloadavg()[0]
+    return res
+
+
+ROWS = [
+    ("cold_run_figures_s", "nfbc run paper-100s, new process, figures included", "s"),
+    ("cold_run_no_figures_s", "nfbc run paper-100s --no-figures, new process", "s"),
+    ("cold_figures_s", "  of which figures (difference of the two)", "s"),
+    ("cold_cosim_s", "  co-simulation wall (summary wall_time_s), new process", "s"),
+    ("cold_floor_cosim_s", "  floor: 2 pass-through FMUs, y/u recorded, new process", "s"),
+    ("cold_floor_wide_cosim_s", "  floor: 2 pass-through FMUs, same traffic, new process", "s"),
+    ("cold_floor_process_s", "  floor whole process (y/u)", "s"),
+    ("ratio_cold_cosim_to_passthrough", "ratio co-simulation / y-u floor, new processes", ""),
+    ("ratio_cold_cosim_to_passthrough_same_traffic", "ratio co-simulation / same-traffic floor",
+     ""),
+    ("warm_cosim_s", "warm in-process co-simulation wall", "s"),
+    ("warm_floor_cosim_s", "warm in-process y/u floor", "s"),
+    ("ratio_warm_cosim_to_passthrough", "ratio warm co-simulation / warm floor", ""),
+    ("warm_figures_s", "make_figures in-process (warm)", "s"),
+]
+
+
+def report(res: dict, before: dict | None) -> None:
+    m = res["machine"]
+    print(f"first run figures: python {m['python']}, {m['cpus']} CPUs, load average (1 min) "
+          f"{m['load_avg_1min_start']:.2f} at start, {m['load_avg_1min_end']:.2f} at end; "
+          f"median (min-max) of {res['repeat']} runs")
+    head = f"{'figure':60s} {'now':>22s}"
+    if before:
+        head += f" {'before':>10s}"
+    print(head + f" {'target':>8s}")
+    for key, label, unit in ROWS:
+        s = res[key]
+        line = f"{label:60s} {s['median']:8.3f}{unit:1s} ({s['min']:.2f}-{s['max']:.2f})"
+        if before:
+            b = before.get(key)
+            line += f" {b['median']:9.3f}{unit:1s}" if b else f" {'-':>10s}"
+        tgt = TARGETS.get(key)
+        line += f" {'<= ' + format(tgt, 'g'):>8s}" if tgt is not None else ""
+        print(line)
+    print("figures drawn: " + ", ".join(res["figures_drawn"]))
+    if before:
+        print(f"before: measured by this script on {before.get('commit', '?')} (load average "
+              f"{before['machine']['load_avg_1min_start']:.2f})")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--save-before", action="store_true",
+                    help=f"write the figures to {BEFORE.name} (the reference printed beside)")
+    args = ap.parse_args(argv)
+    res = measure(args.repeat)
+    try:
+        res["commit"] = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT,
+                                       capture_output=True, text=True).stdout.strip() or None
+    except OSError:
+        res["commit"] = None
+    before = None
+    if BEFORE.exists() and not args.save_before:
+        before = json.loads(BEFORE.read_text())
+    report(res, before)
+    out = BEFORE if args.save_before else AFTER
+    out.write_text(json.dumps(res, indent=2) + "\n")
+    print(f"written {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
