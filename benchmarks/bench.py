@@ -206,7 +206,7 @@ def fmu_round_trip(fmu: Path, repeat: int, n: int = 2000, start: float = -10.0,
 
 def cosim_wall(scenario: str, root: Path, engine: str, fmus: dict | None = None) -> dict:
     """Wall time of one co-simulation from the FMU files (binding, loading, stepping, recording)."""
-    from cosim.master import run
+    from cosim.engine.run import run
     from cosim.scenario import bind, load_scenario
 
     t0 = time.perf_counter()

@@ -77,7 +77,7 @@ def _metrics(r: dict, events: list[float]) -> dict:
                    rms_du=float(np.sqrt(np.mean(np.diff(ut) ** 2))),
                    max_abs_u=float(np.max(np.abs(ut))),
                    max_abs_u_all=float(np.max(np.abs(u))))
-        from cosim.metrics import recovery_times
+        from cosim.engine.metrics import recovery_times
         out["recovery"] = recovery_times(t[tr], et, events, 0.05)
     return out
 

@@ -40,8 +40,8 @@ def _f(x, digits=3):
 
 
 def _scenario(name: str, window: tuple[float, float]) -> dict:
-    from cosim.master import run
-    from cosim.recorder import read_result
+    from cosim.engine.run import run
+    from cosim.engine.recorder import read_result
     from cosim.scenario import bind, load_scenario
 
     with tempfile.TemporaryDirectory() as tmp:

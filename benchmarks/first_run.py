@@ -70,7 +70,7 @@ def _in_process(scenario: str, root: Path, out: Path) -> float:
     try:
         from cosim.engine.run import run
     except ImportError:                      # the layout before cosim/engine/
-        from cosim.master import run
+        from cosim.engine.run import run
     from cosim.scenario import bind, load_scenario
 
     plan = bind(load_scenario(scenario, root=root))
@@ -84,7 +84,7 @@ def _make_figures():
     try:
         from cosim.engine.figures import make_figures
     except ImportError:
-        from cosim.figures import make_figures
+        from cosim.engine.figures import make_figures
     return make_figures
 
 

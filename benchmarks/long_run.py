@@ -2,7 +2,7 @@
 
 Builds the plant and controller FMUs from the working tree into a temporary directory, runs a
 scenario (default ``long-1h``: 3600 s of tracking after the 10-s commissioning, 361,000 steps, a
-2-min 4-kg payload in every 10-min window) with :func:`cosim.master.run`, and every ``--every``
+2-min 4-kg payload in every 10-min window) with :func:`cosim.engine.run.run`, and every ``--every``
 steps samples, from a progress hook:
 
 * the process's resident set size (``psutil`` if installed, else ``/proc/self/statm``) and its peak
@@ -57,10 +57,10 @@ def peak_rss_mb() -> float:
 
 
 class InstanceRegistry:
-    """Remembers the master's :class:`cosim.master.FmuInstance` objects (to sample FMU states)."""
+    """Remembers the master's :class:`cosim.engine.instance.FmuInstance` objects (to sample FMU states)."""
 
     def __init__(self):
-        from cosim import master
+        from cosim.engine import instance as master
 
         self.instances: dict[str, object] = {}
         self._cls = master.FmuInstance
@@ -169,7 +169,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     from cosim.build import build_fmus
-    from cosim.master import run
+    from cosim.engine.run import run
     from cosim.scenario import bind, load_scenario, with_overrides
 
     work = Path(tempfile.mkdtemp(prefix="nfbc-long-run-"))

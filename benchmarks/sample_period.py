@@ -31,7 +31,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from cosim import metrics  # noqa: E402
+from cosim.engine import metrics  # noqa: E402
 from cosim.simulate import simulate  # noqa: E402
 from fmu_src.core.configs import T_REF, default_config  # noqa: E402
 from fmu_src.core.errors import ConfigError  # noqa: E402
@@ -98,7 +98,7 @@ def in_process() -> None:
 
 
 def _nfbc(scenario: str, sets: list[str], step: float | None, out: Path) -> dict:
-    from cosim.master import run
+    from cosim.engine.run import run
     from cosim.scenario import bind, load_scenario, parse_set, with_overrides
 
     sc = with_overrides(load_scenario(scenario), [parse_set(s) for s in sets], step=step)

@@ -238,7 +238,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         algorithm = "jacobi"
     sc = with_overrides(sc, sets, stop_time=args.stop_time, algorithm=algorithm, step=args.step)
     plan = bind(sc)
-    from .master import run
+    from .engine.run import run
 
     out = Path(args.out)
     if out.exists() and not out.is_dir():
@@ -347,9 +347,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 def _figures(out: Path, quiet: bool) -> None:
     try:
-        from cosim.figures import make_figures
+        from cosim.engine.figures import make_figures
     except ImportError as exc:
-        if not quiet and getattr(exc, "name", None) != "cosim.figures":
+        if not quiet and getattr(exc, "name", None) != "cosim.engine.figures":
             print(f"nfbc: figures skipped: {' '.join(str(exc).split())}", file=sys.stderr)
         return
     make_figures(out)
@@ -444,7 +444,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "in a loop needs H = T/n of its sample period T (e.g. --step 0.001 "
                         "with T = 0.01, or --set controller.T=0.001 --step 0.001)")
     r.add_argument("--quiet", action="store_true", help="no progress bar, no report on success")
-    r.add_argument("--no-figures", action="store_true", help="do not call cosim.figures")
+    r.add_argument("--no-figures", action="store_true", help="do not call cosim.engine.figures")
     r.set_defaults(execute=cmd_run)
 
     c = sub.add_parser("compare", help="run a scenario with several controller FMUs (nfbc, pid, "

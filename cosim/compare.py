@@ -14,11 +14,11 @@ For each controller the scenario is rewritten for the replacement FMU: the contr
 FMU path is replaced; start values, events and recorded variables of the controller instance that
 the replacement does not have (parameters only the adaptive controller has, e.g. ``c[1]``, or
 outputs such as ``x_hat[1]`` for the PID) are dropped, and each dropped item is listed in the
-notes. Then the scenario runs as ``nfbc run`` would (cosim.master.run), into
+notes. Then the scenario runs as ``nfbc run`` would (cosim.engine.run.run), into
 ``DIR/<controller>/result.csv`` and ``summary.json``.
 
 ``DIR/comparison.csv`` and ``DIR/comparison.md`` tabulate, per controller, the metrics of
-:mod:`cosim.metrics` recomputed from each ``result.csv`` (the scenario's [metrics] columns and
+:mod:`cosim.engine.metrics` recomputed from each ``result.csv`` (the scenario's [metrics] columns and
 window): RMS and max of ``e = y - y_d``, the same over the last 20 s, max ``|u|``, chatter (RMS of
 ``u_k - u_(k-1)``), the recovery time after each event, and the wall time.
 ``DIR/comparison.png`` overlays ``y`` (with ``y_d``), ``y - y_d`` and ``u`` of all controllers.
@@ -156,12 +156,12 @@ def for_controller(sc: Scenario, ctrl: Controller, root: Path = PROJECT_ROOT,
 
 
 def _metrics(run_dir: Path, plan) -> dict[str, Any]:
-    """Tracking metrics recomputed from ``result.csv`` (cosim.metrics, the scenario's window),
-    ``y``, ``y_d`` and ``u`` paired by sample (cosim.master.sample_offsets)."""
+    """Tracking metrics recomputed from ``result.csv`` (cosim.engine.metrics, the scenario's window),
+    ``y``, ``y_d`` and ``u`` paired by sample (cosim.engine.algorithms.sample_offsets)."""
     import numpy as np
 
-    from . import metrics as M
-    from .master import sample_offsets
+    from .engine import metrics as M
+    from .engine.algorithms import sample_offsets
 
     sc, plan_events = plan.scenario, plan.events
 
@@ -183,7 +183,7 @@ def _read(run_dir: Path):
     """result.csv of a run (no warning for a run that failed before its first row)."""
     import warnings
 
-    from .recorder import read_result
+    from .engine.recorder import read_result
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
@@ -219,7 +219,7 @@ def compare(sc: Scenario, names: list[str], out: Path, *, root: Path = PROJECT_R
     Returns ``{"scenario", "rows": [...], "notes": {controller: [...]}, "files": [...]}``; each
     row holds the controller, its run status and message, and the metrics.
     """
-    from .master import run
+    from .engine.run import run
 
     unknown = [n for n in names if n not in CONTROLLERS]
     if unknown:

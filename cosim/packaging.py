@@ -16,7 +16,7 @@ that they hold the scenario's connections, start values and time grid:
   internal step is the scenario's step, its DefaultExperiment the scenario's start and stop time.
   ``algorithm="gauss-seidel"`` builds it in the toolbox's *sequential* mode, the FMUs stepping in
   the scenario's order (controller, then plant), each with the outputs just computed by the
-  previous one, as :mod:`cosim.master`'s Gauss-Seidel; ``"jacobi"`` in its default *parallel*
+  previous one, as :mod:`cosim.engine.fmpy_engine`'s Gauss-Seidel; ``"jacobi"`` in its default *parallel*
   mode (every FMU steps from the outputs of the previous communication point), as the Jacobi
   master and libcosim.
 

@@ -266,7 +266,7 @@ def main(argv=None) -> int:
                     help="run the TUNED gains in the scalar loop and print the metrics")
     args = ap.parse_args(argv)
     if args.check:
-        from cosim import metrics
+        from cosim.engine import metrics
 
         r = simulate_pid(args.scenario)
         tr = r["t"] >= 0

@@ -173,7 +173,7 @@ class Scenario:
     events: tuple[Event, ...]
     record: RecordSpec
     metrics: MetricsSpec
-    faults: tuple = ()                   # cosim.faults.SensorFault, applied by the FMPy engine
+    faults: tuple = ()                   # cosim.engine.faults.SensorFault, applied by the FMPy engine
 
     @property
     def n_steps(self) -> int:
@@ -508,8 +508,8 @@ def parse_scenario(data: dict, name: str = "scenario", source: Path | None = Non
 
 
 def _parse_faults(ctx: str, fl: Any, conns: list) -> tuple:
-    """``[[faults]]`` tables (cosim.faults): each on one of the scenario's connections."""
-    from .faults import FAULT_KEYS, SensorFault
+    """``[[faults]]`` tables (cosim.engine.faults): each on one of the scenario's connections."""
+    from .engine.faults import FAULT_KEYS, SensorFault
 
     if not isinstance(fl, list):
         raise ScenarioError(f"{ctx}: 'faults' must be an array of tables ([[faults]])")

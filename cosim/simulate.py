@@ -50,7 +50,7 @@ class Scenario:
     plant_model : str  a key of :data:`PLANTS`
     noise_std : float  [rad]  white measurement noise on y (0: none)
     quantization : int  counts per revolution of an encoder on y, after the noise (0: none)
-    sensor_faults : tuple of cosim.faults.SensorFault
+    sensor_faults : tuple of cosim.engine.faults.SensorFault
         Applied after noise and quantization, in order (freeze, dropouts ...; their
         connection is ignored).
     seed : int
@@ -120,7 +120,7 @@ def simulate(scenario: Scenario | str, config: ControllerConfig | str = "default
     m = ctrl.m
     rng = np.random.default_rng(scenario.seed)
     q_step = 2.0 * math.pi / scenario.quantization if scenario.quantization else 0.0
-    from cosim.faults import FaultState
+    from cosim.engine.faults import FaultState
     fault_states = [FaultState(f, T) for f in scenario.sensor_faults]
     events = sorted(scenario.events, key=lambda e: e[0])
     ev_idx = 0
@@ -188,13 +188,13 @@ def simulate(scenario: Scenario | str, config: ControllerConfig | str = "default
 def write_run(result: dict, out_dir, events=()) -> dict:
     """Write an in-process result as a run directory (``result.csv``, ``summary.json``).
 
-    The columns and metrics are those of a co-simulation run (:mod:`cosim.recorder`,
-    :mod:`cosim.metrics`), so figures and comparisons treat both alike.
+    The columns and metrics are those of a co-simulation run (:mod:`cosim.engine.recorder`,
+    :mod:`cosim.engine.metrics`), so figures and comparisons treat both alike.
     """
     from pathlib import Path
 
-    from cosim import metrics
-    from cosim.recorder import CsvRecorder, write_summary
+    from cosim.engine import metrics
+    from cosim.engine.recorder import CsvRecorder, write_summary
 
     out_dir = Path(out_dir)
     cols, arrays = [], []

@@ -3,7 +3,7 @@
 A *study* (TOML, :func:`load_study`) names a base scenario (:mod:`cosim.scenario`) and the
 quantities varied between its runs; a varied quantity is the start value of one FMU variable
 (``instance.variable``, set as ``nfbc run --set`` would set it) or a field of one of the scenario's
-sensor faults (``faults[i].noise_std``, ``.seed``, ``.quantization``; :mod:`cosim.faults`). The
+sensor faults (``faults[i].noise_std``, ``.seed``, ``.quantization``; :mod:`cosim.engine.faults`). The
 base scenario's events still apply (a study of ``paper-payload`` still steps ``m_p`` at 15 s and
 25 s).
 
@@ -22,7 +22,7 @@ Schema (every key optional unless marked)::
                                  # cosim.compare (the exact-model anchor is told the plant):
                                  # study.json then has its figures and the ratios to them
 
-    [[faults]]                   # sensor faults added to the base scenario's (cosim.faults;
+    [[faults]]                   # sensor faults added to the base scenario's (cosim.engine.faults;
     connection = "plant.y -> controller.y"   # fmpy engine), faults[0] the first of all
     noise_std = 1e-4
 
@@ -1007,7 +1007,7 @@ class RunTimeout(KeyboardInterrupt):
 
 
 class _Deadline:
-    """Progress callback of :func:`cosim.master.run` that stops a run after ``seconds``."""
+    """Progress callback of :func:`cosim.engine.run.run` that stops a run after ``seconds``."""
 
     def __init__(self, seconds: float):
         self.seconds = seconds
@@ -1025,7 +1025,7 @@ def _one_line(x: Any) -> str:
 
 
 def _y_stats(out_dir: Path, scenario: Scenario) -> dict[str, Any] | None:
-    from .recorder import read_result
+    from .engine.recorder import read_result
 
     try:
         with warnings.catch_warnings():
@@ -1047,10 +1047,10 @@ def execute_run(task: RunTask, work_dir: Path | None = None) -> dict[str, Any]:
     """Run one co-simulation of a study in this process; never raises for a failing run.
 
     Returns the run's record (the line of ``runs.jsonl``) with the full ``summary`` of
-    :func:`cosim.master.run` under ``"summary"``. ``work_dir`` receives ``result.csv`` and
+    :func:`cosim.engine.run.run` under ``"summary"``. ``work_dir`` receives ``result.csv`` and
     ``summary.json`` (default: a temporary directory, removed afterwards).
     """
-    from .master import run
+    from .engine.run import run
     from .scenario import bind
 
     t0, cpu0 = _time.perf_counter(), _time.process_time()
@@ -1150,7 +1150,7 @@ def _probe() -> dict[str, Any]:
     """Run on a worker before the study: can it import what the runs need?"""
     import fmpy  # noqa: F401
 
-    from . import master  # noqa: F401
+    from .engine import run  # noqa: F401
 
     return {"pid": os.getpid(), "fmpy": fmpy.__version__}
 
@@ -1384,7 +1384,7 @@ class _Outputs:
     """The output directory: journal, per-run summaries, table, aggregate, figures."""
 
     def __init__(self, prep: Prepared, out_dir: Path, resume: bool):
-        from .recorder import write_summary
+        from .engine.recorder import write_summary
 
         self._write_summary = write_summary
         self.prep = prep

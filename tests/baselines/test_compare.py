@@ -7,11 +7,11 @@ import csv
 import numpy as np
 import pytest
 
-from cosim import metrics
+from cosim.engine import metrics
 from cosim.cli import main
 from cosim.compare import CONTROLLERS, compare, for_controller
 from cosim.pid_tuning import simulate_pid
-from cosim.recorder import read_result
+from cosim.engine.recorder import read_result
 from cosim.scenario import bind, load_scenario, parse_scenario, with_overrides
 
 

@@ -8,7 +8,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from cosim import metrics
+from cosim.engine import metrics
 from cosim.simulate import simulate
 from fmu_src.core.configs import default_config, paper_config
 

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from cosim import metrics
-from cosim.faults import SensorFault
+from cosim.engine import metrics
+from cosim.engine.faults import SensorFault
 from cosim.simulate import SCENARIOS, Scenario, simulate
 from fmu_src.core.configs import default_config
 from fmu_src.core.errors import ControllerError

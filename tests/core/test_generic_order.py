@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from cosim import metrics
+from cosim.engine import metrics
 from cosim.simulate import simulate
 from fmu_src.core.config_file import load_config, parse_config
 from fmu_src.core.configs import DEFAULT_CONFIG_FILE, default_config

@@ -11,7 +11,7 @@ import math
 import numpy as np
 import pytest
 
-from cosim import metrics
+from cosim.engine import metrics
 from cosim.simulate import simulate
 from fmu_src.core.configs import T_REF, default_config
 from fmu_src.core.errors import ConfigError

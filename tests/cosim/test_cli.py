@@ -137,9 +137,9 @@ def test_figures_are_made_after_a_successful_run(loop_file, tmp_path, monkeypatc
     import types
 
     calls = []
-    fake = types.ModuleType("cosim.figures")
+    fake = types.ModuleType("cosim.engine.figures")
     fake.make_figures = lambda run_dir: calls.append(Path(run_dir))
-    monkeypatch.setitem(sys.modules, "cosim.figures", fake)
+    monkeypatch.setitem(sys.modules, "cosim.engine.figures", fake)
     out = tmp_path / "fig"
     assert main(["run", str(loop_file), "--out", str(out), "--quiet"]) == 0
     assert calls == [out]

@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cosim import recorder
-from cosim.recorder import CsvRecorder, format_rows
+from cosim.engine import recorder
+from cosim.engine.recorder import CsvRecorder, format_rows
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -86,7 +86,7 @@ def test_the_tables_are_the_powers_of_five_they_claim():
 
 _WRITE = """
 import sys, numpy as np
-from cosim.recorder import CsvRecorder, _compiled_formatter
+from cosim.engine.recorder import CsvRecorder, _compiled_formatter
 rng = np.random.default_rng(9)
 data = rng.standard_normal((250, 6)) * 10.0 ** rng.integers(-9, 9, (250, 6))
 data[3, 2] = np.nan

@@ -3,9 +3,9 @@ from freshly built FMUs: it tracks, and it reproduces the in-process loop."""
 import numpy as np
 import pytest
 
-from cosim import metrics
-from cosim.master import run
-from cosim.recorder import read_result
+from cosim.engine import metrics
+from cosim.engine.run import run
+from cosim.engine.recorder import read_result
 from cosim.scenario import bind, load_scenario
 
 

@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from cosim.master import run
-from cosim.recorder import read_result
+from cosim.engine.run import run
+from cosim.engine.recorder import read_result
 from cosim.scenario import ScenarioError, bind, load_scenario
 
 from conftest import loop_text

@@ -10,8 +10,8 @@ import math
 import numpy as np
 import pytest
 
-from cosim.master import run
-from cosim.recorder import CsvRecorder, read_result
+from cosim.engine.run import run
+from cosim.engine.recorder import CsvRecorder, read_result
 from cosim.scenario import bind, load_scenario, with_overrides
 
 from conftest import loop_text
@@ -297,7 +297,7 @@ def test_prepared_fmi_calls_equal_fmpys_wrappers(standins, write_scenario, tmp_p
                                                  algorithm, mode):
     # batches of several types (Integer n and mode among Reals), a failure at t = 1: the master's
     # prepared calls and FMPy's wrappers (used when FMPy logs calls) give the same file and report
-    from cosim.master import FmuInstance
+    from cosim.engine.instance import FmuInstance
 
     text = FAULTY.format(mode=mode).replace('variables = ["f.y", "src.y", "f.u"]',
                                             'variables = ["f.y", "src.n", "f.mode", "src.y", '
@@ -352,7 +352,7 @@ def test_the_summary_pairs_y_with_the_controller_values_of_the_same_sample(
 def test_sample_offsets_follow_variability_and_read_time():
     from types import SimpleNamespace
 
-    from cosim.master import sample_offsets
+    from cosim.engine.algorithms import sample_offsets
     from cosim.scenario import VarRef
 
     def ref(inst, name, causality, variability):

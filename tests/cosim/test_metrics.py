@@ -1,10 +1,10 @@
-"""cosim.metrics: definitions pinned on hand-made signals."""
+"""cosim.engine.metrics: definitions pinned on hand-made signals."""
 import math
 
 import numpy as np
 import pytest
 
-from cosim import metrics as M
+from cosim.engine import metrics as M
 
 
 def test_rms_max_chatter_closed_form():

@@ -23,10 +23,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cosim.master import run
+from cosim.engine.run import run
 from cosim.packaging import (CONTAINER_NAME, CONTAINER_PORTS, NS, SSP_NAME, build_container,
                              build_ssp)
-from cosim.recorder import read_result
+from cosim.engine.recorder import read_result
 from cosim.scenario import bind, load_scenario, with_overrides
 
 TOL_Y = 1e-9          # rad, see the module docstring

@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from cosim.master import run
-from cosim.recorder import read_result
+from cosim.engine.run import run
+from cosim.engine.recorder import read_result
 from cosim.scenario import bind, load_scenario, with_overrides
 
 
@@ -75,7 +75,7 @@ def _e_u(csv, t0=0.0, t1=np.inf):
 
 def test_paper_scenarios_through_fmpy_meet_the_tracking_figures(paper_runs):
     """Metrics recomputed here from result.csv (not read from summary.json)."""
-    from cosim import metrics
+    from cosim.engine import metrics
 
     a = paper_runs["paper-payload"]
     t, e, u = _e_u(a, 0.0)
@@ -96,14 +96,15 @@ def test_plant_row_read_at_the_start_of_the_step_changes_nothing(project_root, t
     """The plant declares no direct feedthrough (ModelStructure dependencies=""): its row values are
     read once at the start of the step and serve the connection y -> controller.y too. The file is
     the same, byte for byte, as with the two reads at their own points, through a payload event."""
-    import cosim.master as master
+    import cosim.engine.fmpy_engine as fmpy_engine
+    from cosim.engine import algorithms
 
     sc = with_overrides(load_scenario("paper-payload", root=project_root), stop_time=15.5)
     plan = bind(sc)
-    w = master._wiring(plan)
-    assert master._early_readers(plan, w, master._post_step_readers(plan)) == {"plant"}
+    w = algorithms.wiring(plan)
+    assert algorithms.early_readers(plan, w, algorithms.post_step_readers(plan)) == {"plant"}
     run(plan, tmp_path / "early")
-    monkeypatch.setattr(master, "_early_readers", lambda *a: set())
+    monkeypatch.setattr(fmpy_engine, "early_readers", lambda *a: set())
     run(plan, tmp_path / "late")
     early = (tmp_path / "early" / "result.csv").read_bytes()
     assert early == (tmp_path / "late" / "result.csv").read_bytes()
@@ -113,14 +114,14 @@ def test_plant_row_read_at_the_start_of_the_step_changes_nothing(project_root, t
 def test_recording_an_input_that_the_step_sets_keeps_the_late_read(project_root):
     """plant.u is set by the connection from the controller: the plant's row must be read after
     it, so the plant is not an early reader."""
-    import cosim.master as master
+    from cosim.engine import algorithms
 
     sc = load_scenario("paper-100s", root=project_root)
     sc = type(sc)(**{**sc.__dict__, "record": type(sc.record)(
         variables=sc.record.variables + (("plant", "u"),))})
     plan = bind(sc)
-    w = master._wiring(plan)
-    assert master._early_readers(plan, w, master._post_step_readers(plan)) == set()
+    w = algorithms.wiring(plan)
+    assert algorithms.early_readers(plan, w, algorithms.post_step_readers(plan)) == set()
 
 
 def test_prepared_read_of_a_mixed_batch_equals_fmpys(project_root):
@@ -128,12 +129,13 @@ def test_prepared_read_of_a_mixed_batch_equals_fmpys(project_root):
     the prepared call gives FMPy's values and types."""
     import math
 
-    import cosim.master as master
+    from cosim.engine.algorithms import wiring
+    from cosim.engine.instance import FmuInstance, LogRouter
 
     plan = bind(load_scenario("paper-100s", root=project_root))
-    batch = master._wiring(plan).rec["controller"]
+    batch = wiring(plan).rec["controller"]
     assert {r.type for r in batch.refs} == {"Real", "Integer"}
-    inst = master.FmuInstance("controller", plan.models["controller"], master._LogRouter([]))
+    inst = FmuInstance("controller", plan.models["controller"], LogRouter([]))
     try:
         inst.instantiate()
         inst.slave.setupExperiment(startTime=-10.0)

@@ -3,9 +3,9 @@ FMPy master from freshly built FMUs; figures recomputed from result.csv (docs/re
 import numpy as np
 import pytest
 
-from cosim import metrics
-from cosim.master import run
-from cosim.recorder import read_result
+from cosim.engine import metrics
+from cosim.engine.run import run
+from cosim.engine.recorder import read_result
 from cosim.scenario import ScenarioError, bind, load_scenario
 
 pytestmark = pytest.mark.slow
@@ -91,7 +91,7 @@ def test_finer_master_steps_track_with_the_samples_of_the_sample_period(project_
     """h = 0.005 s = T/2 (`step-0.005`): the controller samples at its instants and holds u
     between; the rows there equal paper-payload's (h = T) bit for bit, and so do the summary's
     metrics (taken at the sample instants)."""
-    from cosim.master import run as run_dir
+    from cosim.engine.run import run as run_dir
 
     ref_dir, fine_dir = tmp_path / "ref", tmp_path / "fine"
     _, ref = run_dir(bind(load_scenario("paper-payload", root=project_root)), ref_dir)

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cosim.recorder import read_result
+from cosim.engine.recorder import read_result
 
 from rel_support import ROOT
 

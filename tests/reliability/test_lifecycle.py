@@ -17,7 +17,7 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from cosim.recorder import CsvRecorder, read_result
+from cosim.engine.recorder import CsvRecorder, read_result
 
 from rel_support import FMI2_DISCARD, finite
 

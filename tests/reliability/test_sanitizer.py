@@ -41,7 +41,7 @@ def _plant():
 
 
 def _csv():
-    from cosim import recorder
+    from cosim.engine import recorder
 
     if recorder._compiled_formatter() is None:
         return None

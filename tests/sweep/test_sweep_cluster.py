@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 
 
-from cosim.master import run
+from cosim.engine.run import run
 from cosim.scenario import bind, load_scenario, with_overrides
 from cosim.sweep import flatten_metrics, load_study, read_journal, run_study
 

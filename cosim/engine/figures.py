@@ -24,9 +24,9 @@ __all__ = ["make_figures"]
 
 def _load(run_dir: Path) -> dict[str, np.ndarray]:
     """The columns of ``result.csv``, paired by sample when ``summary.json`` gives the columns'
-    offsets (a Jacobi run: the controller's columns one row late; cosim.metrics.pair_samples)."""
-    from cosim.metrics import pair_samples
-    from cosim.recorder import read_result
+    offsets (a Jacobi run: the controller's columns one row late; cosim.engine.metrics.pair_samples)."""
+    from cosim.engine.metrics import pair_samples
+    from cosim.engine.recorder import read_result
 
     data = read_result(Path(run_dir) / "result.csv")
     out = {name: np.atleast_1d(np.asarray(data[name])) for name in data.dtype.names}

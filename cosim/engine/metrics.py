@@ -21,7 +21,7 @@ Pairing: every figure pairs values of the same sample. A row of ``result.csv`` h
 values as the master read them at ``t_k``, and with the Jacobi algorithm (FMPy's or libcosim's) a
 sampled controller's outputs are read before its step from ``t_k``, i.e. its sample of ``t_(k-1)``:
 row ``k`` holds ``y(t_k)`` beside ``y_d`` and ``u`` of ``t_(k-1)``. :func:`pair_samples` takes
-each column's offset (row ``k`` holds sample ``t_(k + offset)``; ``cosim.master.sample_offsets``)
+each column's offset (row ``k`` holds sample ``t_(k + offset)``; ``cosim.engine.algorithms.sample_offsets``)
 and returns the columns aligned on their samples.
 
 All functions take plain sequences or numpy arrays and never mutate them.

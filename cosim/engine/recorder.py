@@ -12,7 +12,7 @@ column for a 1-h run of 361,000 rows). The master keeps none, so a run's memory 
 with its length (benchmarks/long_run.py).
 
 Row ``k`` holds the sample at ``t_k = t0 + k h``: the values in effect over ``[t_k, t_(k+1))``
-(see :mod:`cosim.master` for which values each algorithm records).
+(see :mod:`cosim.engine.fmpy_engine` for which values each algorithm records).
 
 Speed: the rows of a block are formatted together by ``_csv.c`` (Ryu's shortest digits, laid out as
 ``repr``: the same bytes, tests/cosim/test_csv_format.py), about 1 us per row of 28 columns instead

@@ -1,7 +1,7 @@
 """The same :class:`cosim.scenario.Plan` run through libcosim (libcosimpy), Jacobi-style.
 
 libcosim's fixed-step algorithm steps every FMU from ``t_k`` on the others' outputs of ``t_k``
-and transfers outputs to inputs after the step, which is exactly :mod:`cosim.master`'s Jacobi
+and transfers outputs to inputs after the step, which is exactly :mod:`cosim.engine.fmpy_engine`'s Jacobi
 ordering; the rows written here are the same as that engine's (same CSV, same summary).
 
 Mapping onto libcosimpy:
@@ -35,8 +35,9 @@ import tempfile
 from contextlib import contextmanager
 from typing import Any, Iterator
 
-from .master import Progress, RunFailure, RunOutcome, _one_line
-from .scenario import Plan, ScenarioError, VarRef
+from ..scenario import Plan, ScenarioError, VarRef
+from .base import Progress, RunFailure, RunOutcome, one_line
+from .instance import release_loaded_libraries
 
 __all__ = ["check_plan", "run_libcosim"]
 
@@ -114,7 +115,7 @@ def _last_error() -> str:
     from libcosimpy._internal import get_last_error_message
 
     try:
-        return _one_line(get_last_error_message())
+        return one_line(get_last_error_message())
     except Exception:
         return ""
 
@@ -149,7 +150,7 @@ def run_libcosim(plan: Plan, recorder: Any, progress: Progress | None = None) ->
     if outcome.status == "error":
         said = [m for m in log if m[0] == "fmu" and m[1] >= 2]
         if said:
-            outcome.message += f" (FMU message: {_one_line(said[-1][3])})"
+            outcome.message += f" (FMU message: {one_line(said[-1][3])})"
     return outcome
 
 
@@ -288,6 +289,5 @@ def _run(plan: Plan, recorder: Any, progress: Progress | None) -> RunOutcome:
     finally:
         del ex
         keep.clear()
-        from cosim.master import release_loaded_libraries
         release_loaded_libraries(plan.models[f.name].model_identifier for f in sc.fmus)
     return outcome
