@@ -1,27 +1,28 @@
 """Recording of a run: ``result.csv`` written incrementally, ``summary.json`` at the end.
 
 ``result.csv`` follows FMPy's CSV layout: a header of quoted names, ``"time"`` first, then one
-row per communication point, values written with ``repr`` (shortest string that reads back to
-the same double). Rows are written and flushed in blocks of ``flush_every`` rows (and on
-:meth:`CsvRecorder.flush` and :meth:`CsvRecorder.close`), so a run that fails or is interrupted keeps
-what it computed, and the file holds whole rows only. Booleans are written as 0/1.
+row per communication point, each value the shortest decimal that reads back to the same double
+(``float(text)`` gives the value bit for bit). Rows are written and flushed in blocks of
+``flush_every`` rows (and on :meth:`CsvRecorder.flush` and :meth:`CsvRecorder.close`), so a run
+that fails or is interrupted keeps what it computed, and the file holds whole rows only. Booleans
+are written as 0.0/1.0.
 
 Memory: the recorder holds in memory only the columns named in ``keep`` (8 bytes per value); any
 other column asked for with :meth:`CsvRecorder.column` is read back from the file (0.6 s per
-column for a 1-h run of 361,000 rows). The master keeps none, so a run's memory does not grow
-with its length (benchmarks/long_run.py).
+column for a 1-h run of 361,000 rows). The run driver keeps the three columns of the summary's
+metrics (:mod:`cosim.engine.run`), so a run's memory grows by 24 bytes per row at most.
 
 Row ``k`` holds the sample at ``t_k = t0 + k h``: the values in effect over ``[t_k, t_(k+1))``
 (see :mod:`cosim.engine.fmpy_engine` for which values each algorithm records).
 
-Speed: the rows of a block are formatted together by ``_csv.c`` (Ryu's shortest digits, laid out as
-``repr``: the same bytes, tests/cosim/test_csv_format.py), about 1 us per row of 28 columns instead
-of 13 us for ``repr`` in Python, which remains the fallback (``NFBC_KERNEL=0``, no C compiler;
-compiled on first use by :mod:`fmu_src.native`).
+Text of a value (:func:`format_rows`): the rows of a block are formatted together by orjson
+(shortest round-trip digits, Ryu's algorithm; about 4.5 us per row of 28 columns against 50 us for
+Python's ``repr``, benchmarks in docs/design.md). Its layout differs from ``repr`` in the exponent
+only (``0.00001`` for ``1e-05``, ``2.5e-7`` for ``2.5e-07``, ``1e+16`` alike); a row holding a
+non-finite value (a faulted input: NaN) is written with ``repr`` (``nan``, ``inf``, ``-inf``).
 """
 from __future__ import annotations
 
-import ctypes
 import json
 import math
 from array import array
@@ -29,39 +30,25 @@ from pathlib import Path
 from typing import Any, Iterable, Sequence
 
 import numpy as np
+import orjson
 
 __all__ = ["CsvRecorder", "write_summary", "read_result", "format_rows"]
 
-_CSV_SOURCE = Path(__file__).with_name("_csv.c")
-_MAX_CHARS = 25  # of one value and its separator: "-1.2345678901234567e-308,"
-_formatter: list = []  # [nfbc_format_rows or None] once looked up
+_NUMPY = orjson.OPT_SERIALIZE_NUMPY
 
 
-def _compiled_formatter():
-    """``nfbc_format_rows`` of ``_csv.c``, or None (``NFBC_KERNEL=0``, no compiler)."""
-    if not _formatter:
-        from fmu_src import native
-
-        lib = native.load(_CSV_SOURCE)
-        fn = None
-        if lib is not None:
-            try:
-                fn = lib.nfbc_format_rows
-                L = ctypes.c_long
-                fn.argtypes = [ctypes.c_void_p, L, L, L, ctypes.c_char_p, L]
-                fn.restype = ctypes.c_long
-            except AttributeError:
-                fn = None
-        _formatter.append(fn)
-    return _formatter[0]
+def _finite_rows(a: np.ndarray) -> bytes:
+    """CSV lines of the finite 2-D C-contiguous array ``a``, one per row, each ended by a newline."""
+    text = orjson.dumps(a, option=_NUMPY)            # b"[[v,v,...],[v,...]]"
+    return text[2:-2].replace(b"],[", b"\n") + b"\n"
 
 
-def format_rows(values: array, width: int) -> str:
-    """CSV lines of the row-major doubles ``values``, ``width`` per row, each value as ``repr``.
+def format_rows(values: array | Sequence[float], width: int) -> str:
+    """CSV lines of the row-major doubles ``values``, ``width`` per row.
 
     Parameters
     ----------
-    values : array.array of "d"
+    values : array.array of "d" or sequence of float
         ``n * width`` values.
     width : int
         Values per row, >= 1.
@@ -69,25 +56,31 @@ def format_rows(values: array, width: int) -> str:
     Returns
     -------
     str
-        ``n`` lines, each ended by a newline: ``",".join(map(repr, row)) + "\n"`` for every row.
+        ``n`` lines, each ended by a newline, values joined by commas: each finite value the
+        shortest decimal that ``float()`` reads back to the same double; a row holding a
+        non-finite value as ``",".join(map(repr, row))``.
     """
     if width < 1 or len(values) % width:
         raise ValueError(f"{len(values)} values do not make rows of width={width!r}")
     n = len(values) // width
     if n == 0:
         return ""
-    fn = _compiled_formatter()
-    if fn is None:
-        return ((",".join(["%r"] * width) + "\n") * n) % tuple(values)
-    if not isinstance(values, array) or values.typecode != "d":
-        values = array("d", values)      # the C formatter reads doubles
-    size = n * (_MAX_CHARS * width + 1)
-    buf = ctypes.create_string_buffer(size)
-    address, n_values = values.buffer_info()
-    length = fn(address, n_values, n, width, buf, size)
-    if length < 0:        # the formatter checks the sizes again; never for these
-        raise ValueError(f"_csv.c refused {n} rows of {width} values ({n_values} given)")
-    return ctypes.string_at(buf, length).decode("ascii")
+    if isinstance(values, array) and values.typecode == "d":
+        a = np.frombuffer(values, dtype=float).reshape(n, width)
+    else:
+        a = np.ascontiguousarray(values, dtype=float).reshape(n, width)
+    bad = np.flatnonzero(~np.isfinite(a).all(axis=1))
+    if bad.size == 0:
+        return _finite_rows(a).decode("ascii")
+    parts, start = [], 0
+    for i in bad.tolist():
+        if i > start:
+            parts.append(_finite_rows(a[start:i]).decode("ascii"))
+        parts.append(",".join(map(repr, a[i].tolist())) + "\n")
+        start = i + 1
+    if start < n:
+        parts.append(_finite_rows(a[start:]).decode("ascii"))
+    return "".join(parts)
 
 
 class CsvRecorder:

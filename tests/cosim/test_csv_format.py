@@ -1,24 +1,16 @@
-"""The compiled CSV row formatter (cosim/_csv.c) writes every double exactly as Python's repr, so
-result.csv is the same file with it and without it (NFBC_KERNEL=0 or no compiler)."""
+"""result.csv's text (cosim.engine.recorder.format_rows): every double is written as the shortest
+decimal that reads back to it bit for bit, with the same digits as Python's repr (the format of
+result.csv before orjson wrote it; only the exponent's layout differs), non-finite values as repr."""
 from __future__ import annotations
 
-import os
+import math
 import re
-import subprocess
-import sys
 from array import array
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from cosim.engine import recorder
 from cosim.engine.recorder import CsvRecorder, format_rows
-
-REPO = Path(__file__).resolve().parents[2]
-
-needs_formatter = pytest.mark.skipif(recorder._compiled_formatter() is None,
-                                     reason="no C compiler: the compiled formatter is unavailable")
 
 
 def _doubles() -> np.ndarray:
@@ -44,108 +36,83 @@ def _doubles() -> np.ndarray:
     return np.concatenate(parts)
 
 
-@needs_formatter
-def test_every_double_is_written_as_repr():
+def _digits(text: str) -> tuple[str, str, int]:
+    """(sign, significant digits, decimal exponent of the first digit) of a number's text."""
+    m = re.fullmatch(r"(-?)(\d+)(?:\.(\d*))?(?:e([+-]?\d+))?", text)
+    assert m, text
+    sign, whole, frac, exp = m.group(1), m.group(2), m.group(3) or "", int(m.group(4) or 0)
+    digits = (whole + frac).lstrip("0")
+    lead = len(whole) - (len(whole + frac) - len((whole + frac).lstrip("0")))
+    return sign, digits.rstrip("0") or "0", exp + lead if digits else 0
+
+
+def _bits(values) -> np.ndarray:
+    return np.asarray(values, dtype=float).view(np.int64)
+
+
+def test_every_double_reads_back_bit_for_bit_with_the_digits_of_repr():
     values = _doubles()
     text = format_rows(array("d", values.tolist()), 1)
     got = text.split("\n")
     assert got[-1] == "" and len(got) == len(values) + 1
-    expected = [repr(v) for v in values.tolist()]
-    bad = [(e, g) for e, g in zip(expected, got) if e != g]
+    got = got[:-1]
+    # against the old format (repr): the same doubles, compared exactly (|difference| = 0, NaN's
+    # bits included where repr kept them: repr writes every NaN as nan)
+    fin = np.isfinite(values)
+    np.testing.assert_array_equal(_bits([float(g) for g in got])[fin], _bits(values)[fin])
+    old = [repr(v) for v in values.tolist()]
+    np.testing.assert_array_equal(_bits([float(g) for g in got])[fin],
+                                  _bits([float(o) for o in old])[fin])
+    bad = [(o, g) for o, g, f in zip(old, got, fin) if (_digits(o) != _digits(g) if f else o != g)]
     assert not bad, bad[:10]
+    assert {"nan", "inf", "-inf"} <= set(got)
+    assert "0.00001" in got and "1e+16" in got          # the layout that differs from repr
 
 
-@needs_formatter
 def test_rows_are_joined_by_commas_and_ended_by_newlines():
     rng = np.random.default_rng(5)
     data = rng.standard_normal((37, 29)) * 10.0 ** rng.integers(-12, 12, (37, 29))
     text = format_rows(array("d", data.ravel().tolist()), 29)
-    assert text == "".join(",".join(map(repr, row)) + "\n" for row in data.tolist())
+    lines = text.split("\n")
+    assert lines[-1] == "" and len(lines) == 38
+    fields = [line.split(",") for line in lines[:-1]]
+    assert all(len(f) == 29 for f in fields)
+    np.testing.assert_array_equal(_bits([[float(v) for v in f] for f in fields]), _bits(data))
+    assert [[_digits(v) for v in f] for f in fields] == \
+        [[_digits(repr(v)) for v in row] for row in data.tolist()]
+    assert format_rows(data.ravel().tolist(), 29) == text         # a list gives the same text
     assert format_rows(array("d"), 3) == ""
     with pytest.raises(ValueError, match="width=4"):
         format_rows(array("d", [1.0] * 6), 4)
+    with pytest.raises(ValueError, match="width=0"):
+        format_rows(array("d", [1.0] * 6), 0)
 
 
-def test_the_tables_are_the_powers_of_five_they_claim():
-    source = (REPO / "cosim" / "_csv.c").read_text()
-
-    def table(name):
-        body = re.search(rf"{name}\[(\d+)\]\[2\] = \{{(.*?)\n\}};", source, re.S)
-        rows = re.findall(r"\{ (\d+)u, (\d+)u \}", body.group(2))
-        assert len(rows) == int(body.group(1))
-        return [int(lo) + (int(hi) << 64) for lo, hi in rows]
-
-    for i, v in enumerate(table("POW5_INV_SPLIT")):
-        p5 = 5 ** i
-        assert v == (1 << (p5.bit_length() - 1 + 125)) // p5 + 1, i
-    for i, v in enumerate(table("POW5_SPLIT")):
-        p5 = 5 ** i
-        shift = p5.bit_length() - 125
-        assert v == (p5 >> shift if shift >= 0 else p5 << -shift), i
+def test_rows_with_a_non_finite_value_are_written_as_repr():
+    data = [0.1, -0.0, float("nan"), 1e22, 5e-324, 2.0, 1 / 3, -1e-5, math.inf, 1.0, -math.inf, 2.5]
+    text = format_rows(array("d", data), 4)
+    assert text == ("0.1,-0.0,nan,1e+22\n"
+                    "5e-324,2.0,0.3333333333333333,-0.00001\n"
+                    "inf,1.0,-inf,2.5\n")
 
 
-_WRITE = """
-import sys, numpy as np
-from cosim.engine.recorder import CsvRecorder, _compiled_formatter
-rng = np.random.default_rng(9)
-data = rng.standard_normal((250, 6)) * 10.0 ** rng.integers(-9, 9, (250, 6))
-data[3, 2] = np.nan
-with CsvRecorder(sys.argv[1], [f"c{j}" for j in range(5)], flush_every=40) as rec:
-    for row in data.tolist():
-        rec.write_row(row[0], row[1:])
-print(_compiled_formatter() is not None)
-"""
+_WRITE_ROWS = 250
 
 
-def test_result_csv_is_the_same_file_with_and_without_the_formatter(tmp_path):
-    files = {}
-    for flag in ("1", "0"):
-        out = tmp_path / flag
-        env = {**os.environ, "NFBC_KERNEL": flag}
-        run = subprocess.run([sys.executable, "-c", _WRITE, str(out)], cwd=REPO, env=env,
-                             capture_output=True, text=True, check=True)
-        files[flag] = ((out / "result.csv").read_bytes(), run.stdout.strip())
-    assert files["0"][1] == "False"
-    assert files["1"][0] == files["0"][0]
-    lines = files["0"][0].decode().split("\n")
-    assert len(lines) == 1 + 250 + 1 and lines[-1] == ""
-
-
-def test_python_fallback_formats_as_repr(monkeypatch):
-    monkeypatch.setattr(recorder, "_formatter", [None])
-    data = [0.1, -0.0, float("nan"), 1e22, 5e-324, 2.0, 1 / 3, -1e-5]
-    assert format_rows(array("d", data), 4) == (",".join(map(repr, data[:4])) + "\n"
-                                                + ",".join(map(repr, data[4:])) + "\n")
-
-
-def test_recorder_rows_with_the_fallback_equal_the_compiled_ones(tmp_path, monkeypatch):
-    rng = np.random.default_rng(1)
-    data = rng.standard_normal((130, 4)).tolist()
-
-    def write(directory):
-        with CsvRecorder(directory, ["a", "b", "c"], flush_every=50) as rec:
-            for row in data:
-                rec.write_row(row[0], row[1:])
-        return (directory / "result.csv").read_text()
-
-    compiled = write(tmp_path / "compiled")
-    monkeypatch.setattr(recorder, "_formatter", [None])
-    assert write(tmp_path / "python") == compiled
-    assert compiled.count("\n") == 131
-    assert compiled.split("\n")[1].split(",") == [repr(v) for v in data[0]]
-
-
-@needs_formatter
-def test_the_formatter_refuses_buffers_smaller_than_the_rows():
-    import ctypes
-
-    fn = recorder._compiled_formatter()
-    values = array("d", [1.0, -2.5e-300, 3.0, 4.0])
-    address, n = values.buffer_info()
-    out = ctypes.create_string_buffer(2 * (25 * 2 + 1))
-    assert fn(address, n, 2, 2, out, len(out)) == len("1.0,-2.5e-300\n3.0,4.0\n")
-    assert fn(address, n, 3, 2, out, len(out)) == -1          # more rows than values
-    assert fn(address, n, 2, 2, out, len(out) - 1) == -1      # a buffer too short for the worst
-    assert fn(address, n, 2, 0, out, len(out)) == -1
-    assert fn(address, n, -1, 2, out, len(out)) == -1
-    assert fn(address, n, 2, 2**62, out, len(out)) == -1      # sizes that overflow
+def test_recorder_rows_read_back_to_the_values_written(tmp_path):
+    rng = np.random.default_rng(9)
+    data = rng.standard_normal((_WRITE_ROWS, 6)) * 10.0 ** rng.integers(-9, 9, (_WRITE_ROWS, 6))
+    data[3, 2] = np.nan
+    with CsvRecorder(tmp_path, [f"c{j}" for j in range(5)], flush_every=40) as rec:
+        for row in data.tolist():
+            rec.write_row(row[0], row[1:])
+    text = (tmp_path / "result.csv").read_text()
+    lines = text.split("\n")
+    assert len(lines) == 1 + _WRITE_ROWS + 1 and lines[-1] == ""
+    back = np.array([[float(v) for v in line.split(",")] for line in lines[1:-1]])
+    np.testing.assert_array_equal(np.isnan(back), np.isnan(data))
+    fin = ~np.isnan(data)
+    np.testing.assert_array_equal(_bits(back)[fin], _bits(data)[fin])
+    assert lines[4] == ",".join(map(repr, data[3].tolist()))
+    assert "".join(line + "\n" for line in lines[1:-1]) == \
+        format_rows(array("d", data.ravel().tolist()), 6)

@@ -220,7 +220,7 @@ def test_summary_contents(standins, write_scenario, tmp_path):
     assert summary["start_values"]["controller.K"] == 3.0
 
 
-def test_recorder_writes_whole_rows_in_blocks_as_repr(tmp_path):
+def test_recorder_writes_whole_rows_in_blocks(tmp_path):
     # long rows (30 columns of 17-digit values) do not reach the file between two flushes, so a
     # killed run never leaves a torn row; flush() and close() write what is pending
     rng = np.random.default_rng(3)
@@ -243,9 +243,13 @@ def test_recorder_writes_whole_rows_in_blocks_as_repr(tmp_path):
     rec.close()
     lines = path.read_text().split("\n")
     assert lines[-1] == "" and len(lines) == 1 + 25 + 1
-    expected = [",".join(map(repr, [0.01 * k, *map(float, ([*row[:-1], True] if k == 2 else row))]))
+    expected = [[0.01 * k, *map(float, ([*row[:-1], True] if k == 2 else row))]
                 for k, row in enumerate(data)]
-    assert lines[1:-1] == expected
+    # each value reads back to the double written (bit for bit); a row with NaN or inf is repr's
+    got = [[float(v) for v in line.split(",")] for line in lines[1:-1]]
+    np.testing.assert_array_equal(np.array(got), np.array(expected))
+    assert [np.signbit(v) for v in got[4]] == [np.signbit(v) for v in expected[4]]   # -0.0
+    assert lines[1 + 3] == ",".join(map(repr, expected[3])) and "nan" in lines[1 + 3]
     assert rec.last_time == 0.01 * 24
     rec.flush()  # after close: nothing to do, no error
 

@@ -40,19 +40,10 @@ def _plant():
     return _native.library()
 
 
-def _csv():
-    from cosim.engine import recorder
-
-    if recorder._compiled_formatter() is None:
-        return None
-    return native.load(recorder._CSV_SOURCE)     # the library the formatter came from
-
-
 # every C part of the project: its source and how the project loads it
 C_PARTS = {
     "fmu_src/core/_kernel.c": _kernel,
     "plant_model/_plant.c": _plant,
-    "cosim/_csv.c": _csv,
 }
 
 
