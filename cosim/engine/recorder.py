@@ -9,8 +9,9 @@ are written as 0.0/1.0.
 
 Memory: the recorder holds in memory only the columns named in ``keep`` (8 bytes per value); any
 other column asked for with :meth:`CsvRecorder.column` is read back from the file (0.6 s per
-column for a 1-h run of 361,000 rows). The run driver keeps the three columns of the summary's
-metrics (:mod:`cosim.engine.run`), so a run's memory grows by 24 bytes per row at most.
+column for a 1-h run of 361,000 rows). The run driver keeps the four columns of the summary
+(time, y, y_d, u; :mod:`cosim.engine.run`): 32 bytes per row, 11.6 MB for a 1-h run of 361,000
+rows, instead of reading them back from the file.
 
 Row ``k`` holds the sample at ``t_k = t0 + k h``: the values in effect over ``[t_k, t_(k+1))``
 (see :mod:`cosim.engine.fmpy_engine` for which values each algorithm records).

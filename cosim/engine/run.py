@@ -39,7 +39,10 @@ def summarise(plan: Plan, recorder: Any, outcome: RunOutcome, engine: str,
               wall_time: float) -> dict[str, Any]:
     """The content of ``summary.json``.
 
-    ``metrics`` are :func:`cosim.engine.metrics.tracking_metrics` of the columns named in the scenario's
+    ``max_abs_y`` is the largest finite ``|y|`` (the ``[metrics]`` y column) over every row of
+    the run, commissioning included (None without one), ``y_finite`` whether every y is finite.
+    The columns come from the recorder's memory (kept as the rows streamed), never from
+    ``result.csv``. ``metrics`` are :func:`cosim.engine.metrics.tracking_metrics` of the columns named in the scenario's
     ``[metrics]`` (e = y - y_d) from ``metrics.from_time`` on, each value paired with those of the
     same sample (``sample_offsets``: per column, row ``k`` holds sample ``t_(k + offset)``, see
     :func:`sample_offsets`; with Jacobi a sampled controller's columns are one sample late, and the
@@ -77,6 +80,11 @@ def summarise(plan: Plan, recorder: Any, outcome: RunOutcome, engine: str,
         missing = [c for c, a in ((ms.y, y), (ms.y_d, yd), (ms.u, u)) if a is None]
         met = {"unavailable": f"columns not recorded: {', '.join(missing)}"}
     simulated = (outcome.steps_completed * sc.step)
+    max_abs_y, y_finite = None, True
+    if y is not None and y.size:
+        fin = np.isfinite(y)
+        y_finite = bool(fin.all())
+        max_abs_y = float(np.max(np.abs(y[fin]))) if fin.any() else None
     return {
         "scenario": sc.name,
         "scenario_file": sc.source,
@@ -98,6 +106,8 @@ def summarise(plan: Plan, recorder: Any, outcome: RunOutcome, engine: str,
         "events": [{"time": ev.time, "applied_at": ev.t_applied, "set": ev.target.qualified,
                     "value": ev.value} for ev in plan.events],
         "metrics": met,
+        "max_abs_y": max_abs_y,
+        "y_finite": y_finite,
         "sample_offsets": offsets,
         "wall_time_s": wall_time,
         "simulated_s": simulated,
@@ -127,8 +137,11 @@ def run(plan: Plan, out_dir: Path, engine: str = "fmpy", progress: Progress | No
     out_dir = Path(out_dir)
     (out_dir / "messages.log").unlink(missing_ok=True)  # a previous run's
     t_wall = _time.perf_counter()
-    # rows go to disk only (memory flat in the run length); the summary reads its columns back
-    with CsvRecorder(out_dir, plan.columns, flush_every=flush_every, keep=()) as rec:
+    # rows go to disk as they stream; the summary's columns (time, y, y_d, u: 32 bytes per row)
+    # are kept as they pass, so the summary never reads result.csv back
+    ms = plan.scenario.metrics
+    with CsvRecorder(out_dir, plan.columns, flush_every=flush_every,
+                     keep=("time", ms.y, ms.y_d, ms.u)) as rec:
         if engine == "fmpy":
             from .fmpy_engine import run_fmpy
 

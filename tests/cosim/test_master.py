@@ -220,6 +220,42 @@ def test_summary_contents(standins, write_scenario, tmp_path):
     assert summary["start_values"]["controller.K"] == 3.0
 
 
+@pytest.mark.parametrize("algorithm", ["gauss-seidel", "jacobi"])
+def test_summary_from_the_streamed_columns_equals_the_one_from_result_csv(
+        standins, write_scenario, tmp_path, monkeypatch, algorithm):
+    """The summary takes its columns from the recorder as the rows stream; the figures are those
+    computed from result.csv read back (as before), exactly: metrics with a recovery after each
+    event, and max |y| over the whole run (every row, as a study's divergence check reads it)."""
+    import cosim.engine.recorder as recorder
+
+    extra = """
+        [[events]]
+        time = 0.3
+        set = { "controller.r" = 2.0 }
+        [[events]]
+        time = 0.6
+        set = { "controller.r" = 0.5 }
+    """
+    text = loop_text(K=3.0, t1=2.0).replace("[record]", extra + "\n[record]").replace(
+        'y_d = "y_meas"', 'y_d = "y_meas"\nthreshold = 0.02')
+    _, streamed, res = run_text(text, standins, write_scenario, tmp_path / "stream",
+                                algorithm=algorithm)
+
+    class ReadBack(recorder.CsvRecorder):          # the former path: no column kept in memory
+        def __init__(self, *a, **kw):
+            super().__init__(*a, **{**kw, "keep": ()})
+
+    monkeypatch.setattr(recorder, "CsvRecorder", ReadBack)
+    _, read_back, _ = run_text(text, standins, write_scenario, tmp_path / "reread",
+                               algorithm=algorithm)
+    assert streamed["metrics"] == read_back["metrics"]
+    assert [r["recovery_s"] for r in streamed["metrics"]["recovery"]] != [None, None]
+    assert streamed["max_abs_y"] == read_back["max_abs_y"] == float(np.max(np.abs(res["y"])))
+    assert streamed["y_finite"] is True
+    assert (tmp_path / "stream" / "result.csv").read_bytes() == \
+        (tmp_path / "reread" / "result.csv").read_bytes()
+
+
 def test_recorder_writes_whole_rows_in_blocks(tmp_path):
     # long rows (30 columns of 17-digit values) do not reach the file between two flushes, so a
     # killed run never leaves a torn row; flush() and close() write what is pending
