@@ -11,6 +11,13 @@
 - ``fig8_controls.png``          virtual controls x_2d, x_3d, x_4d and u.
 
 Times before 0 (commissioning) are shaded.
+
+Speed (a first ``nfbc run`` draws these): matplotlib's object API on the Agg canvas (pyplot and its
+backend machinery are never imported); every line of more samples than the axes have pixel columns
+is drawn through :func:`envelope`, the samples of each column's minimum and maximum (the same
+pixels: every column spans what the full line spans there); a step line through its change points;
+fixed margins instead of ``bbox_inches="tight"`` (which draws every figure twice); the plant's true
+functions evaluated once per payload value's parameter set, not rebuilt per row.
 """
 from __future__ import annotations
 
@@ -19,7 +26,85 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["make_figures"]
+__all__ = ["make_figures", "envelope"]
+
+_DPI = 110
+
+
+def envelope(y: np.ndarray, columns: int) -> np.ndarray:
+    """Indices of the samples of ``y`` that draw the same line at ``columns`` pixel columns.
+
+    The samples are cut into ``columns`` runs of consecutive indices (each at most one column
+    wide for samples evenly spaced in time); of each run the indices of its minimum and maximum
+    are kept, with the first and last sample of ``y``. A run whose values are all NaN keeps its
+    first index (the line's gap stays a gap). All indices when ``y`` has no more than
+    ``2 * columns`` samples.
+
+    Parameters
+    ----------
+    y : array, shape (n,)
+    columns : int, >= 1
+
+    Returns
+    -------
+    ndarray of int, increasing
+    """
+    y = np.asarray(y, dtype=float)
+    n = y.size
+    if columns < 1:
+        raise ValueError(f"columns must be >= 1, got {columns!r}")
+    if n <= 2 * columns:
+        return np.arange(n)
+    width = -(-n // columns)                         # samples per run (ceil)
+    runs = -(-n // width)
+    pad = runs * width - n
+    lo = np.concatenate([y, np.full(pad, np.nan)]).reshape(runs, width)
+    nan = np.isnan(lo)
+    empty = nan.all(axis=1)
+    start = np.arange(runs) * width
+    i_min = start + np.argmin(np.where(nan, np.inf, lo), axis=1)
+    i_max = start + np.argmax(np.where(nan, -np.inf, lo), axis=1)
+    i_min[empty] = start[empty]
+    i_max[empty] = start[empty]
+    return np.unique(np.concatenate([[0, n - 1], i_min, i_max]))
+
+
+def _line(ax, t, y, *args, **kwargs):
+    """``_line(ax, t, y, ...)`` through :func:`envelope` at the figure's pixel width."""
+    fig = ax.figure
+    columns = max(1, int(round(ax.get_position().width * fig.get_figwidth() * _DPI)))
+    idx = envelope(y, columns)
+    return ax.plot(t[idx], np.asarray(y)[idx], *args, **kwargs)
+
+
+def _step_post(ax, t, y, *args, **kwargs):
+    """``ax.step(t, y, where="post", ...)`` through the change points of ``y`` alone."""
+    y = np.asarray(y)
+    if y.size > 2:
+        idx = np.unique(np.concatenate([[0, y.size - 1], np.flatnonzero(y[1:] != y[:-1]) + 1]))
+    else:
+        idx = np.arange(y.size)
+    return ax.step(t[idx], y[idx], *args, where="post", **kwargs)
+
+
+def _figure(**kwargs):
+    """A matplotlib Figure on the Agg canvas (no pyplot)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(**kwargs)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _save(fig, path: Path, right: float = 0.25, hspace: float = 0.12) -> Path:
+    """Write ``fig`` as PNG with fixed margins [in] (a layout engine or ``bbox_inches="tight"``
+    would draw the figure twice: a third of the time of a figure)."""
+    w, h = fig.get_figwidth(), fig.get_figheight()
+    fig.subplots_adjust(left=0.8 / w, right=1.0 - right / w, bottom=0.5 / h, top=1.0 - 0.35 / h,
+                        hspace=hspace)
+    fig.savefig(path, dpi=_DPI)
+    return path
 
 
 def _load(run_dir: Path) -> dict[str, np.ndarray]:
@@ -55,20 +140,13 @@ def make_figures(run_dir, config=None) -> list[Path]:
     config : ControllerConfig, optional
         For the membership functions (default: the shipped default configuration).
     """
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     run_dir = Path(run_dir)
     d = _load(run_dir)
     t = d["time"]
     out = []
 
-    def save(fig, name):
-        path = run_dir / name
-        fig.savefig(path, dpi=110, bbox_inches="tight")
-        plt.close(fig)
-        out.append(path)
+    def save(fig, name, **kw):
+        out.append(_save(fig, run_dir / name, **kw))
 
     have = set(d)
     e = d["y"] - d["y_d"] if {"y", "y_d"} <= have else None
@@ -76,56 +154,57 @@ def make_figures(run_dir, config=None) -> list[Path]:
         e = np.where(t >= 0, e, np.nan)          # tracking error: tracking starts at t = 0
     mp = d.get("m_p")
     if e is not None and mp is not None and np.ptp(mp) > 0:
-        fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(9, 5.5), sharex=True,
-                                       gridspec_kw={"height_ratios": [3, 1.3]})
-        ax1.plot(t, d["y_d"], "k--", lw=1.2, label="$y_d$")
-        ax1.plot(t, d["y"], "C0", lw=1.0, label="$y = x_1$")
+        fig = _figure(figsize=(9, 5.5))
+        ax1, ax2 = fig.subplots(2, 1, sharex=True, gridspec_kw={"height_ratios": [3, 1.3]})
+        _line(ax1, t, d["y_d"], "k--", lw=1.2, label="$y_d$")
+        _line(ax1, t, d["y"], "C0", lw=1.0, label="$y = x_1$")
         ax1.set_ylabel("link angle [rad]")
         axp = ax1.twinx()
-        axp.step(t, mp, "C3", where="post", lw=0.8, alpha=0.7)
+        _step_post(axp, t, mp, "C3", lw=0.8, alpha=0.7)
         axp.set_ylabel("payload $m_p$ [kg]", color="C3")
         ax1.legend(loc="upper right")
         ax1.set_title("Tracking under payload change (paper Fig. 4)")
-        ax2.plot(t, e, "C0", lw=0.8)
+        _line(ax2, t, e, "C0", lw=0.8)
         ax2.set_ylabel("$y - y_d$ [rad]")
         ax2.set_xlabel("time [s]")
         for ax in (ax1, ax2):
             _shade(ax, t)
         ax2.set_xlim(ax1.get_xlim())
-        save(fig, "fig4_tracking_payload.png")
+        save(fig, "fig4_tracking_payload.png", right=0.75)
 
     if e is not None:
-        fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(9, 5.5), sharex=True,
-                                       gridspec_kw={"height_ratios": [3, 1.3]})
-        ax1.plot(t, d["y_d"], "k--", lw=1.2, label="$y_d$")
-        ax1.plot(t, d["y"], "C0", lw=1.0, label="$y$")
+        fig = _figure(figsize=(9, 5.5))
+        ax1, ax2 = fig.subplots(2, 1, sharex=True, gridspec_kw={"height_ratios": [3, 1.3]})
+        _line(ax1, t, d["y_d"], "k--", lw=1.2, label="$y_d$")
+        _line(ax1, t, d["y"], "C0", lw=1.0, label="$y$")
         if "x_hat[1]" in have:
-            ax1.plot(t, d["x_hat[1]"], "C1:", lw=1.2, label=r"$\hat y = \hat x_1$")
+            _line(ax1, t, d["x_hat[1]"], "C1:", lw=1.2, label=r"$\hat y = \hat x_1$")
         if "y_i" in have:
-            ax1.plot(t, d["y_i"], "C2-.", lw=1.0, label=r"identified system $y_i = \xi_1$")
+            _line(ax1, t, d["y_i"], "C2-.", lw=1.0, label=r"identified system $y_i = \xi_1$")
         ax1.set_ylabel("[rad]")
         ax1.legend(loc="upper right", fontsize=8)
         ax1.set_title("Tracking (paper Fig. 5)")
-        ax2.plot(t, e, "C0", lw=0.8)
+        _line(ax2, t, e, "C0", lw=0.8)
         ax2.set_ylabel("$y - y_d$ [rad]")
         ax2.set_xlabel("time [s]")
         for ax in (ax1, ax2):
             _shade(ax, t)
         save(fig, "fig5_tracking.png")
 
-    out.append(_membership(run_dir, config, plt))
+    out.append(_membership(run_dir, config))
 
     if {"f_hat[4]", "g_hat[4]", "x[1]", "m_p"} <= have:
-        out.append(_identified(run_dir, d, plt))
+        out.append(_identified(run_dir, d))
 
     xd = [f"x_d[{i}]" for i in range(2, 5) if f"x_d[{i}]" in have]
     if xd and "u" in have:
-        fig, axes = plt.subplots(len(xd) + 1, 1, figsize=(9, 1.8 * (len(xd) + 1)), sharex=True)
+        fig = _figure(figsize=(9, 1.8 * (len(xd) + 1)))
+        axes = fig.subplots(len(xd) + 1, 1, sharex=True)
         for ax, name in zip(axes, xd):
-            ax.plot(t, d[name], lw=0.8)
+            _line(ax, t, d[name], lw=0.8)
             ax.set_ylabel(f"${name[0]}_{{{name[4]}d}}$")
             _shade(ax, t)
-        axes[-1].plot(t, d["u"], "C3", lw=0.8)
+        _line(axes[-1], t, d["u"], "C3", lw=0.8)
         axes[-1].set_ylabel("u [N.m]")
         axes[-1].set_xlabel("time [s]")
         _shade(axes[-1], t)
@@ -134,7 +213,7 @@ def make_figures(run_dir, config=None) -> list[Path]:
     return [p for p in out if p is not None]
 
 
-def _membership(run_dir: Path, config, plt) -> Path:
+def _membership(run_dir: Path, config) -> Path:
     from fmu_src.core.anfis import bell
     from fmu_src.core.configs import default_config
 
@@ -148,7 +227,8 @@ def _membership(run_dir: Path, config, plt) -> Path:
         if key not in seen:
             seen.add(key)
             uniq.append((name, m))
-    fig, axes = plt.subplots(max(1, len(uniq)), 1, figsize=(8, 2.4 * max(1, len(uniq))), squeeze=False)
+    fig = _figure(figsize=(8, 2.4 * max(1, len(uniq))))
+    axes = fig.subplots(max(1, len(uniq)), 1, squeeze=False)
     names = cfg.structure.names or tuple(f"x{i}" for i in range(1, cfg.structure.m + 1))
     for ax, (name, m) in zip(axes[:, 0], uniq):
         lo = min(c - 3 * a for c, a in zip(m.centers, m.widths))
@@ -160,10 +240,7 @@ def _membership(run_dir: Path, config, plt) -> Path:
         ax.set_ylabel("membership")
         ax.legend(fontsize=7, ncol=min(5, m.size))
     axes[0, 0].set_title(f"Membership functions, configuration '{cfg.name}' (paper Fig. 6)")
-    path = run_dir / "fig6_membership.png"
-    fig.savefig(path, dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    return path
+    return _save(fig, run_dir / "fig6_membership.png", hspace=0.55)
 
 
 def _run_config(run_dir: Path):
@@ -187,7 +264,7 @@ def _run_config(run_dir: Path):
         return None
 
 
-def _identified(run_dir: Path, d: dict, plt) -> Path:
+def _identified(run_dir: Path, d: dict) -> Path:
     """alpha_hat, beta_hat and the predicted y'''' against the plant's true values."""
     from plant_model.flexible_joint import FlexibleJointParams, true_functions
 
@@ -198,22 +275,25 @@ def _identified(run_dir: Path, d: dict, plt) -> Path:
     cache = {}
     for k in range(len(t)):
         mp = float(d["m_p"][k])
-        p = cache.setdefault(mp, base.with_(m_p=mp))
+        p = cache.get(mp)
+        if p is None:                 # one parameter set per payload value, not per row
+            p = cache[mp] = base.with_(m_p=mp)
         tf = true_functions(x[k], p)
         alpha[k], beta[k] = tf["alpha"], tf["beta"]
     u = d["u"]
     a_hat, b_hat = d["f_hat[4]"], d["g_hat[4]"]
-    fig, axes = plt.subplots(3, 1, figsize=(9, 7.5), sharex=True)
-    axes[0].plot(t, alpha, "k", lw=1.0, label=r"true $\alpha$")
-    axes[0].plot(t, a_hat, "C1", lw=0.8, label=r"identified $\hat\alpha(\hat\zeta)$")
+    fig = _figure(figsize=(9, 7.5))
+    axes = fig.subplots(3, 1, sharex=True)
+    _line(axes[0], t, alpha, "k", lw=1.0, label=r"true $\alpha$")
+    _line(axes[0], t, a_hat, "C1", lw=0.8, label=r"identified $\hat\alpha(\hat\zeta)$")
     axes[0].set_ylabel(r"$\alpha$ [rad/s$^4$]")
-    axes[1].plot(t, beta, "k", lw=1.0, label=r"true $\beta = g_2 g_4$")
-    axes[1].plot(t, b_hat, "C1", lw=0.8, label=r"identified $\hat\beta$")
+    _line(axes[1], t, beta, "k", lw=1.0, label=r"true $\beta = g_2 g_4$")
+    _line(axes[1], t, b_hat, "C1", lw=0.8, label=r"identified $\hat\beta$")
     axes[1].set_ylabel(r"$\beta$ [rad/s$^4$/N.m]")
-    axes[2].plot(t, alpha + beta * u, "k", lw=1.0, label=r"true $y'''' = \alpha + \beta u$")
-    axes[2].plot(t, a_hat + b_hat * u, "C1", lw=0.8, label=r"identified $\hat\alpha + \hat\beta u$")
+    _line(axes[2], t, alpha + beta * u, "k", lw=1.0, label=r"true $y'''' = \alpha + \beta u$")
+    _line(axes[2], t, a_hat + b_hat * u, "C1", lw=0.8, label=r"identified $\hat\alpha + \hat\beta u$")
     if "sigma_hat" in d:
-        axes[2].plot(t, a_hat + b_hat * u + d["sigma_hat"], "C2", lw=0.6, alpha=0.8,
+        _line(axes[2], t, a_hat + b_hat * u + d["sigma_hat"], "C2", lw=0.6, alpha=0.8,
                      label=r"with observer's $\hat\sigma$")
     axes[2].set_ylabel(r"$y''''$")
     axes[2].set_xlabel("time [s]")
@@ -221,7 +301,4 @@ def _identified(run_dir: Path, d: dict, plt) -> Path:
         ax.legend(fontsize=7, loc="upper right")
         _shade(ax, t)
     axes[0].set_title("Identified vs true functions, normal form (paper Fig. 7); shaded: commissioning")
-    path = run_dir / "fig7_identified_functions.png"
-    fig.savefig(path, dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    return path
+    return _save(fig, run_dir / "fig7_identified_functions.png")
