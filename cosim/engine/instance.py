@@ -19,6 +19,8 @@ from typing import Any, Callable
 from ..scenario import ModelInfo, VarRef
 from .base import FMI2_ERROR, FMI2_FATAL, RunFailure, one_line
 
+from fmpy.fmi1 import FMICallException
+
 __all__ = ["Batch", "FmuInstance", "LogRouter", "release_loaded_libraries", "reset_fmpy_log_proxy"]
 
 _MAX_OK_MESSAGES = 1000  # status-OK log messages kept per instance (warnings and worse: all)
@@ -186,8 +188,6 @@ class FmuInstance:
 
     def call(self, function: str, t: float | None, fn: Callable[..., Any], *args: Any) -> Any:
         """Run one FMI call; turn a failure into :class:`RunFailure` with the FMU's message."""
-        from fmpy.fmi1 import FMICallException
-
         self._current = []
         try:
             return fn(*args)
@@ -253,16 +253,19 @@ class FmuInstance:
         self.call("fmi2DoStep", t, self.slave.doStep, t, h)
 
     # -- prepared calls for the stepping loop ------------------------------------------------
-    def _c_functions(self) -> dict[str, Any] | None:
-        """The FMU's FMI functions as FMPy bound them (argument types set), or None.
+    _PREPARED = ("fmi2GetReal", "fmi2GetInteger", "fmi2GetBoolean", "fmi2SetReal",
+                 "fmi2SetInteger", "fmi2SetBoolean", "fmi2DoStep")
 
-        None when FMPy logs the calls (``fmiCallLogger``) or keeps them elsewhere than in
-        ``_functions`` (another FMPy version): then the prepared calls use FMPy's wrappers.
+    def _fmi_functions(self) -> dict[str, Callable[..., int]] | None:
+        """FMPy's public FMI 2.0 functions of this slave (``FMU2Slave.fmi2GetReal`` ...), or None.
+
+        Each takes the C arguments (arrays made once by the prepared calls), returns the status and
+        raises ``FMICallException`` above fmi2Warning (and logs the call when FMPy's
+        ``fmiCallLogger`` is set). None (then the prepared calls use ``getReal`` ...) when this
+        FMPy has not all of them.
         """
-        if getattr(self.slave, "fmiCallLogger", None) is not None:
-            return None
-        functions = getattr(self.slave, "_functions", None)
-        return functions if isinstance(functions, dict) else None
+        functions = {name: getattr(self.slave, name, None) for name in self._PREPARED}
+        return None if any(f is None for f in functions.values()) else functions
 
     def _failure(self, function: str, status: int | None, t: float | None,
                  exc: BaseException | None = None) -> RunFailure:
@@ -276,15 +279,15 @@ class FmuInstance:
     def reader(self, batch: Batch, grouped: bool = False) -> Callable[[float | None], list[Any]]:
         """``t -> self.get(batch, t)``, with the value-reference and value arrays made once.
 
-        Calls the FMU's C functions directly (FMPy's ``getReal`` builds both arrays and checks the
-        status in two Python frames per call); the values, their types and the failures
+        Calls FMPy's ``fmi2GetReal`` ... on arrays made once (its ``getReal`` builds both arrays
+        at every call); the values, their types and the failures
         (:class:`RunFailure` with the FMU's message) are those of :meth:`get`. With ``grouped``
         the values come in the order of ``batch.grouped_positions`` (no reordering of a batch of
         several types).
         """
         from fmpy.fmi2 import fmi2Boolean, fmi2Integer, fmi2Real, fmi2ValueReference
 
-        functions = self._c_functions()
+        functions = self._fmi_functions()
         ctypes_of = {"Real": fmi2Real, "Integer": fmi2Integer, "Boolean": fmi2Boolean}
         if functions is None or not batch.groups or any(k not in ctypes_of for k in batch.groups):
             if grouped:
@@ -306,6 +309,8 @@ class FmuInstance:
                 self._current = []
                 try:
                     status = fn(component, vr, n, buf)
+                except FMICallException as exc:
+                    raise self._failure(name, exc.status, t) from None
                 except Exception as exc:
                     raise self._failure(name, None, t, exc) from None
                 if status > 1:
@@ -319,6 +324,8 @@ class FmuInstance:
                 self._current = []
                 try:
                     status = fn(component, vr, n, buf)
+                except FMICallException as exc:
+                    raise self._failure(name, exc.status, t) from None
                 except Exception as exc:
                     raise self._failure(name, None, t, exc) from None
                 if status > 1:
@@ -338,7 +345,7 @@ class FmuInstance:
         :meth:`reader`); values converted as by :meth:`set` (float, int, bool)."""
         from fmpy.fmi2 import fmi2Boolean, fmi2Integer, fmi2Real, fmi2ValueReference
 
-        functions = self._c_functions()
+        functions = self._fmi_functions()
         types = {"Real": (fmi2Real, float), "Integer": (fmi2Integer, int),
                  "Boolean": (fmi2Boolean, bool)}
         if functions is None or not batch.groups or any(k not in types for k in batch.groups):
@@ -360,6 +367,8 @@ class FmuInstance:
                 self._current = []
                 try:
                     status = fn(component, vr, 1, buf)
+                except FMICallException as exc:
+                    raise self._failure(name, exc.status, t) from None
                 except Exception as exc:
                     raise self._failure(name, None, t, exc) from None
                 if status > 1:
@@ -372,6 +381,8 @@ class FmuInstance:
                 self._current = []
                 try:
                     status = fn(component, vr, n, buf)
+                except FMICallException as exc:
+                    raise self._failure(name, exc.status, t) from None
                 except Exception as exc:
                     raise self._failure(name, None, t, exc) from None
                 if status > 1:
@@ -382,7 +393,7 @@ class FmuInstance:
         """``t -> self.do_step(t, h)`` through the FMU's C function (as :meth:`reader`)."""
         from fmpy.fmi2 import fmi2True
 
-        functions = self._c_functions()
+        functions = self._fmi_functions()
         if functions is None:
             return lambda t: self.do_step(t, h)
         fn, component, h = functions["fmi2DoStep"], self.slave.component, float(h)
@@ -391,6 +402,8 @@ class FmuInstance:
             self._current = []
             try:
                 status = fn(component, t, h, fmi2True)
+            except FMICallException as exc:
+                raise self._failure("fmi2DoStep", exc.status, t) from None
             except Exception as exc:
                 raise self._failure("fmi2DoStep", None, t, exc) from None
             if status > 1:

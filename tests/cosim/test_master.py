@@ -346,7 +346,7 @@ def test_prepared_fmi_calls_equal_fmpys_wrappers(standins, write_scenario, tmp_p
     runs = {}
     for prepared in (True, False):
         if not prepared:
-            monkeypatch.setattr(FmuInstance, "_c_functions", lambda self: None)
+            monkeypatch.setattr(FmuInstance, "_fmi_functions", lambda self: None)
         out = tmp_path / str(prepared)
         outcome, summary, res = run_text(text, standins, write_scenario, out, algorithm=algorithm)
         runs[prepared] = ((out / "result.csv").read_bytes(), outcome.status, outcome.message,
