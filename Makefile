@@ -45,6 +45,7 @@ sanitize: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench.py
+	$(PY) benchmarks/first_run.py
 
 # The family studies and the figures of the adaptive design against its targets (about 1-2 h on
 # two cores): benchmarks/envelope*/ (study.json, runs.csv, CDF figures) and benchmarks/envelope.md
