@@ -20,7 +20,9 @@ warm (in this process, after a first run that unpacked the FMUs and imported the
 
 Writes ``benchmarks/first_run.json`` and prints each figure beside the one measured by this script
 on the commit before the engine's rework (``benchmarks/first_run_before.json``), when present.
-Not a test: figures depend on the machine and its load (the 1-min load average is printed).
+Not a test: figures depend on the machine and its load (the 1-min load average is printed); on a
+shared machine the CPU time of each process (user + sys) is printed too, as it depends less on
+the load than wall time does.
 
     .venv/bin/python benchmarks/first_run.py [--repeat N] [--save-before]
 """
@@ -30,6 +32,7 @@ import argparse
 import json
 import os
 import platform
+import resource
 import statistics
 import subprocess
 import sys
@@ -55,13 +58,16 @@ def _nfbc_run(scenario: Path, out: Path, figures: bool) -> dict:
     cmd = [sys.executable, "-m", "cosim.cli", "run", str(scenario), "--out", str(out), "--quiet"]
     if not figures:
         cmd.append("--no-figures")
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
     wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     if proc.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)} failed ({proc.returncode}): {proc.stderr.strip()}")
     summary = json.loads((out / "summary.json").read_text())
-    return {"wall_s": wall, "cosim_s": summary["wall_time_s"],
+    return {"wall_s": wall, "cpu_s": cpu, "cosim_s": summary["wall_time_s"],
             "figures": sorted(p.name for p in out.glob("*.png"))}
 
 
@@ -119,6 +125,9 @@ def measure(repeat: int) -> dict:
         res["figures_drawn"] = runs["figures"][0]["figures"]
         res["cold_run_figures_s"] = _stats([r["wall_s"] for r in runs["figures"]])
         res["cold_run_no_figures_s"] = _stats([r["wall_s"] for r in runs["no_figures"]])
+        res["cold_run_figures_cpu_s"] = _stats([r["cpu_s"] for r in runs["figures"]])
+        res["cold_run_no_figures_cpu_s"] = _stats([r["cpu_s"] for r in runs["no_figures"]])
+        res["cold_floor_process_cpu_s"] = _stats([r["cpu_s"] for r in runs["floor"]])
         res["cold_figures_s"] = _stats([a["wall_s"] - b["wall_s"] for a, b in
                                         zip(runs["figures"], runs["no_figures"])])
         res["cold_cosim_s"] = _stats([r["cosim_s"] for r in runs["no_figures"]])
@@ -154,6 +163,9 @@ ROWS = [
     ("cold_run_figures_s", "nfbc run paper-100s, new process, figures included", "s"),
     ("cold_run_no_figures_s", "nfbc run paper-100s --no-figures, new process", "s"),
     ("cold_figures_s", "  of which figures (difference of the two)", "s"),
+    ("cold_run_figures_cpu_s", "  CPU (user + sys) of the run with figures", "s"),
+    ("cold_run_no_figures_cpu_s", "  CPU (user + sys) of the run without figures", "s"),
+    ("cold_floor_process_cpu_s", "  CPU (user + sys) of the y/u floor's whole process", "s"),
     ("cold_cosim_s", "  co-simulation wall (summary wall_time_s), new process", "s"),
     ("cold_floor_cosim_s", "  floor: 2 pass-through FMUs, y/u recorded, new process", "s"),
     ("cold_floor_wide_cosim_s", "  floor: 2 pass-through FMUs, same traffic, new process", "s"),
