@@ -101,7 +101,7 @@ def _save(fig, path: Path, right: float = 0.25, hspace: float = 0.12) -> Path:
     """Write ``fig`` as PNG with fixed margins [in] (a layout engine or ``bbox_inches="tight"``
     would draw the figure twice: a third of the time of a figure)."""
     w, h = fig.get_figwidth(), fig.get_figheight()
-    fig.subplots_adjust(left=0.8 / w, right=1.0 - right / w, bottom=0.5 / h, top=1.0 - 0.35 / h,
+    fig.subplots_adjust(left=1.05 / w, right=1.0 - right / w, bottom=0.5 / h, top=1.0 - 0.35 / h,
                         hspace=hspace)
     fig.savefig(path, dpi=_DPI)
     return path
