@@ -10,8 +10,8 @@ import math
 import numpy as np
 import pytest
 
-from cosim.master import run
-from cosim.recorder import CsvRecorder, read_result
+from cosim.engine.run import run
+from cosim.engine.recorder import CsvRecorder, read_result
 from cosim.scenario import bind, load_scenario, with_overrides
 
 from conftest import loop_text
@@ -220,7 +220,43 @@ def test_summary_contents(standins, write_scenario, tmp_path):
     assert summary["start_values"]["controller.K"] == 3.0
 
 
-def test_recorder_writes_whole_rows_in_blocks_as_repr(tmp_path):
+@pytest.mark.parametrize("algorithm", ["gauss-seidel", "jacobi"])
+def test_summary_from_the_streamed_columns_equals_the_one_from_result_csv(
+        standins, write_scenario, tmp_path, monkeypatch, algorithm):
+    """The summary takes its columns from the recorder as the rows stream; the figures are those
+    computed from result.csv read back (as before), exactly: metrics with a recovery after each
+    event, and max |y| over the whole run (every row, as a study's divergence check reads it)."""
+    import cosim.engine.recorder as recorder
+
+    extra = """
+        [[events]]
+        time = 0.3
+        set = { "controller.r" = 2.0 }
+        [[events]]
+        time = 0.6
+        set = { "controller.r" = 0.5 }
+    """
+    text = loop_text(K=3.0, t1=2.0).replace("[record]", extra + "\n[record]").replace(
+        'y_d = "y_meas"', 'y_d = "y_meas"\nthreshold = 0.02')
+    _, streamed, res = run_text(text, standins, write_scenario, tmp_path / "stream",
+                                algorithm=algorithm)
+
+    class ReadBack(recorder.CsvRecorder):          # the former path: no column kept in memory
+        def __init__(self, *a, **kw):
+            super().__init__(*a, **{**kw, "keep": ()})
+
+    monkeypatch.setattr(recorder, "CsvRecorder", ReadBack)
+    _, read_back, _ = run_text(text, standins, write_scenario, tmp_path / "reread",
+                               algorithm=algorithm)
+    assert streamed["metrics"] == read_back["metrics"]
+    assert [r["recovery_s"] for r in streamed["metrics"]["recovery"]] != [None, None]
+    assert streamed["max_abs_y"] == read_back["max_abs_y"] == float(np.max(np.abs(res["y"])))
+    assert streamed["y_finite"] is True
+    assert (tmp_path / "stream" / "result.csv").read_bytes() == \
+        (tmp_path / "reread" / "result.csv").read_bytes()
+
+
+def test_recorder_writes_whole_rows_in_blocks(tmp_path):
     # long rows (30 columns of 17-digit values) do not reach the file between two flushes, so a
     # killed run never leaves a torn row; flush() and close() write what is pending
     rng = np.random.default_rng(3)
@@ -243,9 +279,13 @@ def test_recorder_writes_whole_rows_in_blocks_as_repr(tmp_path):
     rec.close()
     lines = path.read_text().split("\n")
     assert lines[-1] == "" and len(lines) == 1 + 25 + 1
-    expected = [",".join(map(repr, [0.01 * k, *map(float, ([*row[:-1], True] if k == 2 else row))]))
+    expected = [[0.01 * k, *map(float, ([*row[:-1], True] if k == 2 else row))]
                 for k, row in enumerate(data)]
-    assert lines[1:-1] == expected
+    # each value reads back to the double written (bit for bit); a row with NaN or inf is repr's
+    got = [[float(v) for v in line.split(",")] for line in lines[1:-1]]
+    np.testing.assert_array_equal(np.array(got), np.array(expected))
+    assert [np.signbit(v) for v in got[4]] == [np.signbit(v) for v in expected[4]]   # -0.0
+    assert lines[1 + 3] == ",".join(map(repr, expected[3])) and "nan" in lines[1 + 3]
     assert rec.last_time == 0.01 * 24
     rec.flush()  # after close: nothing to do, no error
 
@@ -297,7 +337,7 @@ def test_prepared_fmi_calls_equal_fmpys_wrappers(standins, write_scenario, tmp_p
                                                  algorithm, mode):
     # batches of several types (Integer n and mode among Reals), a failure at t = 1: the master's
     # prepared calls and FMPy's wrappers (used when FMPy logs calls) give the same file and report
-    from cosim.master import FmuInstance
+    from cosim.engine.instance import FmuInstance
 
     text = FAULTY.format(mode=mode).replace('variables = ["f.y", "src.y", "f.u"]',
                                             'variables = ["f.y", "src.n", "f.mode", "src.y", '
@@ -306,7 +346,7 @@ def test_prepared_fmi_calls_equal_fmpys_wrappers(standins, write_scenario, tmp_p
     runs = {}
     for prepared in (True, False):
         if not prepared:
-            monkeypatch.setattr(FmuInstance, "_c_functions", lambda self: None)
+            monkeypatch.setattr(FmuInstance, "_fmi_functions", lambda self: None)
         out = tmp_path / str(prepared)
         outcome, summary, res = run_text(text, standins, write_scenario, out, algorithm=algorithm)
         runs[prepared] = ((out / "result.csv").read_bytes(), outcome.status, outcome.message,
@@ -352,7 +392,7 @@ def test_the_summary_pairs_y_with_the_controller_values_of_the_same_sample(
 def test_sample_offsets_follow_variability_and_read_time():
     from types import SimpleNamespace
 
-    from cosim.master import sample_offsets
+    from cosim.engine.algorithms import sample_offsets
     from cosim.scenario import VarRef
 
     def ref(inst, name, causality, variability):
