@@ -129,7 +129,7 @@ def _floor_scenario(path: Path, echo: dict, wide: bool, project: Path) -> Path:
     """The pass-through floor of paper-100s: same steps and connections; with ``wide``, also the
     same recorded traffic (each recorded Real/Integer of an FMU read from a pass-through output of
     that type), else only plant.y and controller.u."""
-    from cosim.scenario import load_scenario
+    from cosim.scenarios.schema import load_scenario
     from fmpy import read_model_description
 
     record = ['"plant.y"', '"controller.u"']
@@ -207,7 +207,8 @@ def fmu_round_trip(fmu: Path, repeat: int, n: int = 2000, start: float = -10.0,
 def cosim_wall(scenario: str, root: Path, engine: str, fmus: dict | None = None) -> dict:
     """Wall time of one co-simulation from the FMU files (binding, loading, stepping, recording)."""
     from cosim.master import run
-    from cosim.scenario import bind, load_scenario
+    from cosim.scenarios.binding import bind
+    from cosim.scenarios.schema import load_scenario
 
     t0 = time.perf_counter()
     sc = load_scenario(scenario, root=root)

@@ -1,7 +1,7 @@
 """The family of arms, in process: the draws of a shipped study run by the in-process closed loop.
 
 Reads the ``[random]`` table of ``cosim/studies/envelope.toml`` (or ``envelope-payload.toml``)
-and draws the same samples as ``nfbc sweep`` does (:func:`cosim.sweep.draw_value`, nominal values
+and draws the same samples as ``nfbc sweep`` does (:func:`cosim.study.expansion.draw_value`, nominal values
 from Table 1), then runs each sample with :func:`cosim.simulate.simulate` (no FMI: seconds, not
 minutes), once with the default adaptive controller and once with the exact-model anchor, and
 prints the figures of the family (success rate, percentiles of RMS e, RMS du, max |u|, recovery,
@@ -18,7 +18,6 @@ import json
 import math
 import sys
 import time
-import tomllib
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
@@ -28,7 +27,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from cosim import sweep  # noqa: E402
+from cosim.study.expansion import draw_value  # noqa: E402
+from cosim.study.schema import fault_target, load_study  # noqa: E402
 from cosim.simulate import Scenario, simulate  # noqa: E402
 from plant_model.flexible_joint import FlexibleJointParams  # noqa: E402
 
@@ -38,15 +38,11 @@ BOUND_E, BOUND_Y = 1.0, math.pi
 def draws(study: str, samples: int | None = None, first: int = 0) -> list[dict]:
     """The samples of the study's ``[random]`` table as ``{plant: {...}, noise_std, quantization,
     seed}`` (the draws of ``nfbc sweep``)."""
-    path = sweep.resolve_study(study)
-    data = tomllib.loads(path.read_text(encoding="utf-8"))
-    rt = data["random"]
-    seed, n = int(rt["seed"]), int(rt["samples"]) if samples is None else samples
-    body = {k: v for k, v in rt.items() if k not in ("samples", "seed")}
-    specs = [sweep._draw(path.name, name, spec)
-             for name, spec in sweep._leaves(body, set(sweep._DRAW_KINDS) | {"relative"})]
+    st = load_study(study)
+    seed, n = st.seed, st.samples if samples is None else samples
+    specs = st.draws
     nominal = asdict(FlexibleJointParams())
-    fault = dict(data.get("faults", [{}])[0]) if data.get("faults") else {}
+    fault = dict(st.faults[0]) if st.faults else {}
     out = []
     for i in range(first, first + n):
         s = {"index": i, "plant": {}, "noise_std": fault.get("noise_std", 0.0),
@@ -54,9 +50,9 @@ def draws(study: str, samples: int | None = None, first: int = 0) -> list[dict]:
         for d in specs:
             if d.name.startswith("plant."):
                 key = d.name.split(".", 1)[1]
-                s["plant"][key] = sweep.draw_value(d, seed, i, nominal[key])
+                s["plant"][key] = draw_value(d, seed, i, nominal[key])
             else:
-                s[sweep.fault_target(d.name)[1]] = sweep.draw_value(d, seed, i)
+                s[fault_target(d.name)[1]] = draw_value(d, seed, i)
         out.append(s)
     return out
 

@@ -42,7 +42,8 @@ def _f(x, digits=3):
 def _scenario(name: str, window: tuple[float, float]) -> dict:
     from cosim.master import run
     from cosim.recorder import read_result
-    from cosim.scenario import bind, load_scenario
+    from cosim.scenarios.binding import bind
+    from cosim.scenarios.schema import load_scenario
 
     with tempfile.TemporaryDirectory() as tmp:
         outcome, _ = run(bind(load_scenario(name, root=ROOT)), Path(tmp))

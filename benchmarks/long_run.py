@@ -170,7 +170,8 @@ def main(argv=None) -> int:
 
     from cosim.build import build_fmus
     from cosim.master import run
-    from cosim.scenario import bind, load_scenario, with_overrides
+    from cosim.scenarios.binding import bind
+    from cosim.scenarios.schema import load_scenario, with_overrides
 
     work = Path(tempfile.mkdtemp(prefix="nfbc-long-run-"))
     build_fmus(work / "dist", ("plant", "controller"))

@@ -99,7 +99,8 @@ def in_process() -> None:
 
 def _nfbc(scenario: str, sets: list[str], step: float | None, out: Path) -> dict:
     from cosim.master import run
-    from cosim.scenario import bind, load_scenario, parse_set, with_overrides
+    from cosim.scenarios.binding import bind
+    from cosim.scenarios.schema import load_scenario, parse_set, with_overrides
 
     sc = with_overrides(load_scenario(scenario), [parse_set(s) for s in sets], step=step)
     t0 = time.perf_counter()

@@ -44,8 +44,11 @@ def main(argv: list[str] | None = None) -> int:
     from distributed import Client, LocalCluster
 
     from cosim.build import build_fmus
-    from cosim.scenario import SCENARIO_DIR
-    from cosim.sweep import _probe, load_study, read_journal, run_study
+    from cosim.scenarios.schema import SCENARIO_DIR
+    from cosim.study.execution import run_study
+    from cosim.study.outputs import read_journal
+    from cosim.study.schema import load_study
+    from cosim.study.worker import probe
 
     work = Path(tempfile.mkdtemp(prefix="nfbc-bench-")) if args.keep is None else args.keep
     work.mkdir(parents=True, exist_ok=True)
@@ -70,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
                                dashboard_address=":0", silence_logs=logging.ERROR)
         client = Client(cluster)
         client.wait_for_workers(n)
-        client.run(_probe)  # imports on every worker, outside the timed part
+        client.run(probe)  # imports on every worker, outside the timed part
         t_ready = time.perf_counter()
         try:
             out = work / f"workers-{n}"

@@ -40,7 +40,7 @@ def cmd_build(args: argparse.Namespace) -> int:
         from cosim.build import FMU_SPECS, build_fmus
     except ImportError as exc:
         raise UsageError(f"the FMU builder is not available: {exc}") from None
-    from .scenario import PROJECT_ROOT
+    from .scenarios.schema import PROJECT_ROOT
 
     if args.config is not None or args.name is not None:
         return _build_for_config(args, PROJECT_ROOT)
@@ -125,7 +125,7 @@ def cmd_fmu_python(args: argparse.Namespace) -> int:
 
 
 def cmd_list(args: argparse.Namespace) -> int:
-    from .scenario import list_scenarios
+    from .scenarios.schema import list_scenarios
 
     items = list_scenarios()
     width = max((len(n) for n, _ in items), default=0)
@@ -135,7 +135,8 @@ def cmd_list(args: argparse.Namespace) -> int:
 
 
 def cmd_validate(args: argparse.Namespace) -> int:
-    from .scenario import DEFAULT_FMUS, PROJECT_ROOT, ScenarioError, read_model
+    from .scenarios.fmu_files import read_model
+    from .scenarios.schema import DEFAULT_FMUS, PROJECT_ROOT, ScenarioError
 
     paths = [Path(p) for p in args.fmus] or [PROJECT_ROOT / p for p in DEFAULT_FMUS.values()]
     for p in paths:  # broken files are input errors, reported before any validation output
@@ -226,7 +227,8 @@ class _StopBetweenSteps:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from .scenario import bind, load_scenario, parse_set, with_overrides
+    from .scenarios.binding import bind
+    from .scenarios.schema import load_scenario, parse_set, with_overrides
 
     sc = load_scenario(args.scenario)
     sets = [parse_set(s) for s in args.set or ()]
@@ -276,7 +278,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_compare(args: argparse.Namespace) -> int:
     from .compare import CONTROLLERS, compare
-    from .scenario import load_scenario, parse_set, with_overrides
+    from .scenarios.schema import load_scenario, parse_set, with_overrides
 
     names = [n.strip() for n in args.controllers.split(",") if n.strip()]
     if not names:
@@ -305,7 +307,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
 def cmd_sweep(args: argparse.Namespace) -> int:
     import signal
 
-    from .sweep import load_study, run_study
+    from .study.execution import run_study
+    from .study.schema import load_study
 
     if args.scheduler is not None and args.workers is not None:
         raise UsageError("--workers sizes the local cluster; with --scheduler the cluster "
@@ -483,7 +486,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from .scenario import ScenarioError
+    from .scenarios.schema import ScenarioError
 
     try:
         return int(args.execute(args))

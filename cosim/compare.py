@@ -32,7 +32,9 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable
 
-from .scenario import PROJECT_ROOT, FmuSpec, Scenario, ScenarioError, bind, read_model
+from .scenarios.binding import bind
+from .scenarios.fmu_files import read_model
+from .scenarios.schema import PROJECT_ROOT, FmuSpec, Scenario, ScenarioError
 
 __all__ = ["CONTROLLERS", "TOLD_PLANTS", "Controller", "for_controller", "compare"]
 

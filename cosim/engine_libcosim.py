@@ -36,7 +36,8 @@ from contextlib import contextmanager
 from typing import Any, Iterator
 
 from .master import Progress, RunFailure, RunOutcome, _one_line
-from .scenario import Plan, ScenarioError, VarRef
+from .scenarios.binding import Plan, VarRef
+from .scenarios.schema import ScenarioError
 
 __all__ = ["check_plan", "run_libcosim"]
 

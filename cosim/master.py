@@ -53,7 +53,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from .scenario import ModelInfo, Plan, ScenarioError, VarRef
+from .scenarios.binding import Plan, VarRef
+from .scenarios.fmu_files import ModelInfo
+from .scenarios.schema import ScenarioError
 
 __all__ = ["RunFailure", "RunOutcome", "FmuInstance", "run_fmpy", "run", "summarise",
            "sample_offsets"]

@@ -37,7 +37,8 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from .scenario import FmuSpec, Plan, ScenarioError, bind, load_scenario
+from .scenarios.binding import Plan, bind
+from .scenarios.schema import FmuSpec, ScenarioError, load_scenario
 
 __all__ = ["SSP_NAME", "CONTAINER_NAME", "CONTAINER_PORTS", "closed_loop_plan", "build_ssp",
            "build_container", "ssd_text"]

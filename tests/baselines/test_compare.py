@@ -12,7 +12,8 @@ from cosim.cli import main
 from cosim.compare import CONTROLLERS, compare, for_controller
 from cosim.pid_tuning import simulate_pid
 from cosim.recorder import read_result
-from cosim.scenario import bind, load_scenario, parse_scenario, with_overrides
+from cosim.scenarios.binding import bind
+from cosim.scenarios.schema import load_scenario, parse_scenario, with_overrides
 
 
 @pytest.fixture(scope="module")

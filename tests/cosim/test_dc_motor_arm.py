@@ -6,7 +6,8 @@ import pytest
 from cosim import metrics
 from cosim.master import run
 from cosim.recorder import read_result
-from cosim.scenario import bind, load_scenario
+from cosim.scenarios.binding import bind
+from cosim.scenarios.schema import load_scenario
 
 
 @pytest.fixture(scope="module")

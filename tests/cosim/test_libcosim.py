@@ -4,7 +4,8 @@ import pytest
 
 from cosim.master import run
 from cosim.recorder import read_result
-from cosim.scenario import ScenarioError, bind, load_scenario
+from cosim.scenarios.binding import bind
+from cosim.scenarios.schema import ScenarioError, load_scenario
 
 from conftest import loop_text
 

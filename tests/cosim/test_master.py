@@ -12,7 +12,8 @@ import pytest
 
 from cosim.master import run
 from cosim.recorder import CsvRecorder, read_result
-from cosim.scenario import bind, load_scenario, with_overrides
+from cosim.scenarios.binding import bind
+from cosim.scenarios.schema import load_scenario, with_overrides
 
 from conftest import loop_text
 
@@ -353,7 +354,7 @@ def test_sample_offsets_follow_variability_and_read_time():
     from types import SimpleNamespace
 
     from cosim.master import sample_offsets
-    from cosim.scenario import VarRef
+    from cosim.scenarios.binding import VarRef
 
     def ref(inst, name, causality, variability):
         return VarRef(inst, name, 0, "Real", causality, variability)

@@ -27,7 +27,8 @@ from cosim.master import run
 from cosim.packaging import (CONTAINER_NAME, CONTAINER_PORTS, NS, SSP_NAME, build_container,
                              build_ssp)
 from cosim.recorder import read_result
-from cosim.scenario import bind, load_scenario, with_overrides
+from cosim.scenarios.binding import bind
+from cosim.scenarios.schema import load_scenario, with_overrides
 
 TOL_Y = 1e-9          # rad, see the module docstring
 TOL_U = 1e-6          # N.m: u amplifies a difference in y about 260-fold (measured: 3.9e-10 N.m

@@ -4,7 +4,8 @@ import pytest
 
 from cosim.master import run
 from cosim.recorder import read_result
-from cosim.scenario import bind, load_scenario, with_overrides
+from cosim.scenarios.binding import bind
+from cosim.scenarios.schema import load_scenario, with_overrides
 
 
 @pytest.fixture(scope="session")

@@ -3,8 +3,10 @@ import tomllib
 
 import pytest
 
-from cosim.scenario import (PROJECT_ROOT, ScenarioError, bind, gauss_seidel_order, list_scenarios,
-                            load_scenario, parse_scenario, parse_set, with_overrides)
+from cosim.scenarios.binding import bind
+from cosim.scenarios.ordering import gauss_seidel_order
+from cosim.scenarios.schema import (PROJECT_ROOT, ScenarioError, list_scenarios, load_scenario,
+                                    parse_scenario, parse_set, with_overrides)
 
 from conftest import loop_text
 

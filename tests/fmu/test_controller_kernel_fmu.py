@@ -23,7 +23,8 @@ import json, sys, tempfile
 from pathlib import Path
 sys.path.insert(0, sys.argv[3])
 from cosim.master import run
-from cosim.scenario import bind, load_scenario
+from cosim.scenarios.binding import bind
+from cosim.scenarios.schema import load_scenario
 from cosim.recorder import read_result
 text = Path(sys.argv[3], "cosim", "scenarios", "paper-100s.toml").read_text()
 text = text.replace('"dist/NeuroFuzzyController.fmu"', repr(sys.argv[1]).replace("'", '"'))

@@ -14,7 +14,8 @@ import fmpy
 import pytest
 
 from cosim.cli import main
-from cosim.scenario import ScenarioError, read_model
+from cosim.scenarios.fmu_files import read_model
+from cosim.scenarios.schema import ScenarioError
 
 from rel_support import ROOT
 

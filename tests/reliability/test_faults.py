@@ -6,7 +6,8 @@ import pytest
 from cosim import metrics
 from cosim.master import run
 from cosim.recorder import read_result
-from cosim.scenario import ScenarioError, bind, load_scenario
+from cosim.scenarios.binding import bind
+from cosim.scenarios.schema import ScenarioError, load_scenario
 
 pytestmark = pytest.mark.slow
 
@@ -107,7 +108,7 @@ def test_finer_master_steps_track_with_the_samples_of_the_sample_period(project_
 
 def test_a_master_step_not_dividing_the_sample_period_is_refused_in_a_loop(project_root):
     """h = 0.004 s: the FMU would refuse the step passing t = 0.01 s; nfbc says so at once."""
-    from cosim.scenario import with_overrides
+    from cosim.scenarios.schema import with_overrides
 
     sc = with_overrides(load_scenario("paper-payload", root=project_root), step=0.004)
     with pytest.raises(ScenarioError, match=r"h=0.004 s does not divide the sample period T=0.01"):

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from cosim.scenario import SCENARIO_DIR
+from cosim.scenarios.schema import SCENARIO_DIR
 
 HERE = Path(__file__).parent
 

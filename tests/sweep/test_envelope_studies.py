@@ -15,7 +15,8 @@ from pathlib import Path
 
 import pytest
 
-from cosim.sweep import STUDY_DIR, parse_study, run_study
+from cosim.study.execution import run_study
+from cosim.study.schema import STUDY_DIR, parse_study
 
 pytestmark = pytest.mark.slow
 SAMPLES = 12

@@ -1,4 +1,4 @@
-"""The study schema and the pure functions of cosim.sweep (no Dask; one test reads the session's FMUs)."""
+"""The study schema and the pure functions of cosim.study (no Dask; one test reads the session's FMUs)."""
 from __future__ import annotations
 
 import json
@@ -7,9 +7,12 @@ import math
 import numpy as np
 import pytest
 
-from cosim.sweep import (STUDY_DIR, Divergence, StudyError, aggregate, classify, draw_value,
-                         expand, fault_target, flatten_metrics, list_studies, load_study,
-                         parse_study, read_journal, run_id, table)
+from cosim.study.aggregation import aggregate, classify, flatten_metrics
+from cosim.study.expansion import draw_value, expand, run_id
+from cosim.study.outputs import read_journal
+from cosim.study.schema import (STUDY_DIR, Divergence, StudyError, fault_target, list_studies,
+                                load_study, parse_study)
+from cosim.study.tables import table
 
 
 def study(**kw):
@@ -204,8 +207,8 @@ def test_draw_value_relative_needs_nominal():
 
 def test_a_study_may_set_the_communication_step(sweep_fmus, tmp_path):
     """`step` overrides the base scenario's (e.g. a grid over controller.T needs h = T/n of each)."""
-    from cosim.scenario import SCENARIO_DIR
-    from cosim.sweep import base_scenario
+    from cosim.scenarios.schema import SCENARIO_DIR
+    from cosim.study.prepare import base_scenario
 
     # paper-payload (-10 .. 40 s) on the session's FMUs (a clean clone has no dist/)
     text = (SCENARIO_DIR / "paper-payload.toml").read_text(encoding="utf-8")

@@ -11,8 +11,12 @@ from pathlib import Path
 
 
 from cosim.master import run
-from cosim.scenario import bind, load_scenario, with_overrides
-from cosim.sweep import flatten_metrics, load_study, read_journal, run_study
+from cosim.scenarios.binding import bind
+from cosim.scenarios.schema import load_scenario, with_overrides
+from cosim.study.aggregation import flatten_metrics
+from cosim.study.execution import run_study
+from cosim.study.outputs import read_journal
+from cosim.study.schema import load_study
 
 STOP = 0.05  # [s] commissioning from -2 s (see conftest), then 5 samples of tracking
 
