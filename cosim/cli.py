@@ -158,25 +158,6 @@ def cmd_validate(args: argparse.Namespace) -> int:
     return EXIT_FAILED if bad else EXIT_OK
 
 
-class _Bar:
-    """tqdm progress bar that appears only once a run has taken more than two seconds."""
-
-    def __init__(self, total: int, label: str):
-        from tqdm import tqdm
-
-        self._bar = tqdm(total=total, desc=label, unit="step", delay=2.0, mininterval=0.5,
-                         leave=False, file=sys.stderr, dynamic_ncols=True)
-        self._done = 0
-
-    def __call__(self, k: int, n: int) -> None:
-        if k - self._done >= 50 or k == n:
-            self._bar.update(k - self._done)
-            self._done = k
-
-    def close(self) -> None:
-        self._bar.close()
-
-
 class _StopBetweenSteps:
     """SIGINT and SIGTERM during a run: note the signal, stop at the next step boundary.
 
@@ -248,15 +229,18 @@ def cmd_run(args: argparse.Namespace) -> int:
     bar = None
     if not args.quiet:
         try:
-            bar = _Bar(sc.n_steps, sc.name)
+            from tqdm import tqdm
         except ImportError:  # tqdm is optional: no progress bar without it
-            bar = None
+            tqdm = None
+        if tqdm is not None:  # shown once a run has taken more than two seconds
+            bar = tqdm(total=sc.n_steps, desc=sc.name, unit="step", delay=2.0, mininterval=0.5,
+                       miniters=50, leave=False, file=sys.stderr, dynamic_ncols=True)
     stop = _StopBetweenSteps()
 
     def progress(k: int, n: int) -> None:
         stop.check()
         if bar is not None:
-            bar(k, n)
+            bar.update(k - bar.n)
 
     try:
         with stop:

@@ -5,10 +5,11 @@ A scenario is read in two stages, each validated strictly with one-line errors
 
 1. :func:`load_scenario` parses the TOML file into a frozen :class:`Scenario` (structure, keys,
    types, time grid) without touching any FMU;
-2. :func:`cosim.scenarios.binding.bind` reads each FMU's ``modelDescription.xml`` and resolves every ``instance.variable``
-   to a :class:`VarRef` (value reference, type, causality), checking that connections go from an
-   output to an input of the same type, that start values and events target settable variables,
-   and derives the Gauss-Seidel order. The result is a :class:`Plan`, which the engines execute.
+2. :func:`cosim.scenarios.binding.bind` reads each FMU's ``modelDescription.xml`` and resolves
+   every ``instance.variable`` to a ``VarRef`` (value reference, type, causality), checking that
+   connections go from an output to an input of the same type, that start values and events
+   target settable variables, and derives the Gauss-Seidel order. The result is a ``Plan``, which
+   the engines execute.
 
 Schema (every key optional unless marked)::
 

@@ -2,12 +2,13 @@
 file, the key path, the value and the rule.
 
 The scenario and study schemas declare their tables as ``msgspec.Struct`` types (unknown keys
-forbidden, constraints as ``msgspec.Meta``); :func:`convert` turns a table into its type and rewrites
-msgspec's ``ValidationError`` (``Expected `float`, got `str` - at `$.stop_time```) into the project's
-one-line form (``paper.toml: 'stop_time' must be a number, got string '10'``). A Struct may set a
-class variable ``needs`` (``"needs both 'from' and 'to'"``) said when one of its required keys is
-missing. What a type cannot say (a name of the form ``instance.variable``, values that must be
-finite, rules between keys) the schemas check after the conversion.
+forbidden, constraints as ``msgspec.Meta``); :func:`convert` turns a table into its type and
+rewrites msgspec's ``ValidationError`` (``Expected `float`, got `str` - at `$.stop_time```) into
+the project's one-line form (``paper.toml: 'stop_time' must be a number, got string '10'``). A
+Struct may set a class variable ``needs`` (``"needs both 'from' and 'to'"``), said when one of its
+required keys is missing. Non-finite floats are refused by :func:`check_finite`; what a type
+cannot say (a name of the form ``instance.variable``, rules between keys) the schemas check after
+the conversion.
 """
 from __future__ import annotations
 
@@ -120,7 +121,7 @@ def _step(t: Any, data: Any, token: tuple[str, str]) -> tuple[Any, Any]:
 
 
 def _expected(t: Any) -> str:
-    """What a value of type ``t`` is, as a message says it (``a number``, ``an array of tables``)."""
+    """What a value of type ``t`` is in a message's words (``a number``, ``an array of tables``)."""
     t = _strip(t)
     origin = typing.get_origin(t)
     if origin is typing.Literal:

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import math
 import os
+import sys
 import time as _time
 from pathlib import Path
 from typing import Any, Callable
@@ -14,34 +15,9 @@ from .records import one_line, sha256_bytes
 from .schema import Study, StudyError
 from .worker import dask_execute, probe
 
-
-class _Bar:
-    """Runs done / failed / remaining (tqdm on stderr)."""
-
-    def __init__(self, total: int, done: int, failed: int, label: str):
-        import sys
-
-        from tqdm import tqdm
-
-        self.failed = failed
-        self.total = total
-        self._bar = tqdm(total=total, initial=done, desc=label, unit="run", file=sys.stderr,
-                         dynamic_ncols=True, mininterval=0.5, smoothing=0.1)
-        self._post()
-
-    def _post(self) -> None:
-        n = self._bar.n
-        self._bar.set_postfix_str(f"done {n}, failed {self.failed}, remaining {self.total - n}")
-
-    def update(self, failed: bool) -> None:
-        self.failed += bool(failed)
-        n = self._bar.n + 1
-        self._bar.set_postfix_str(f"done {n}, failed {self.failed}, remaining {self.total - n}",
-                                  refresh=False)
-        self._bar.update(1)
-
-    def close(self) -> None:
-        self._bar.close()
+# tqdm's own format: "<study>:  40%|####      | 8/20 runs done, failed=1 [00:12<00:18]"
+_BAR_FORMAT = ("{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} runs done{postfix} "
+               "[{elapsed}<{remaining}]")
 
 
 def _connect(scheduler: str | None, workers: int | None, dashboard_address: str):
@@ -116,7 +92,7 @@ def run_study(study: Study, out_dir: Path, *, root: Path | None = None,
     prep = prepare(study, base, anchor)
     outputs = Outputs(prep, out_dir, resume)
     pending = [r for r in prep.runs if r.run_id not in outputs.records]
-    n_failed0 = sum(1 for r in outputs.records.values() if r["status"] != "ok")
+    failed = sum(1 for r in outputs.records.values() if r["status"] != "ok")
     say(f"{study.name}: {len(prep.runs)} runs, {len(outputs.records)} already done, "
         f"{len(pending)} to run")
     extra: dict[str, Any] = {"scheduler": scheduler, "workers": None, "dashboard": None,
@@ -130,6 +106,15 @@ def run_study(study: Study, out_dir: Path, *, root: Path | None = None,
     client = cluster = None
     bar = None
     futures: dict[Any, RunSpec] = {}
+
+    def record(rec: dict) -> None:
+        nonlocal failed
+        outputs.record(rec)
+        if bar is not None:
+            failed += rec["status"] != "ok"
+            bar.set_postfix(failed=failed, refresh=False)
+            bar.update(1)
+
     interrupted = False
     try:
         client, cluster = _connect(scheduler, workers, dashboard_address)
@@ -159,9 +144,13 @@ def run_study(study: Study, out_dir: Path, *, root: Path | None = None,
             futures[f] = spec
         if progress:
             try:
-                bar = _Bar(len(prep.runs), len(outputs.records), n_failed0, study.name)
+                from tqdm import tqdm
             except ImportError:
-                bar = None
+                tqdm = None
+            if tqdm is not None:
+                bar = tqdm(total=len(prep.runs), initial=len(outputs.records), desc=study.name,
+                           unit="run", file=sys.stderr, dynamic_ncols=True, mininterval=0.5,
+                           smoothing=0.1, bar_format=_BAR_FORMAT, postfix={"failed": failed})
         first_seen: dict[str, float] = {}
         hard = 2.0 * study.timeout + hard_grace
         while futures:
@@ -170,13 +159,9 @@ def run_study(study: Study, out_dir: Path, *, root: Path | None = None,
             except TimeoutError:
                 done = set()
             for f in done:
-                spec = futures.pop(f)
-                rec = _collect(f, spec)
-                outputs.record(rec)
-                if bar is not None:
-                    bar.update(rec["status"] != "ok")
+                record(_collect(f, futures.pop(f)))
             if futures and math.isfinite(hard):
-                _hard_timeouts(client, futures, first_seen, hard, outputs, bar)
+                _hard_timeouts(client, futures, first_seen, hard, record)
     except KeyboardInterrupt:
         interrupted = True
         raise
@@ -218,7 +203,7 @@ def _collect(f: Any, spec: RunSpec) -> dict:
 
 
 def _hard_timeouts(client: Any, futures: dict, first_seen: dict[str, float], hard: float,
-                   outputs: Outputs, bar: _Bar | None) -> None:
+                   record: Callable[[dict], None]) -> None:
     """Cancel runs stuck for longer than ``hard`` seconds and restart their workers."""
     now = _time.monotonic()
     try:
@@ -240,9 +225,7 @@ def _hard_timeouts(client: Any, futures: dict, first_seen: dict[str, float], har
                 rec.update(status="timeout", worker=worker,
                            message=f"no result within {hard:g} s (stuck inside an FMU call; "
                                    "the run was cancelled and its worker restarted)")
-                outputs.record(rec)
-                if bar is not None:
-                    bar.update(True)
+                record(rec)
                 stuck_workers.add(worker)
     if stuck_workers:
         for w in stuck_workers:

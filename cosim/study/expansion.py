@@ -17,6 +17,7 @@ from ..scenarios.schema import Scenario
 from .records import canonical
 from .schema import Draw, Study, StudyError, fault_target
 
+
 @dataclass(frozen=True)
 class RunSpec:
     """One run of a study: the varied values (actual values, relative ones already scaled)."""

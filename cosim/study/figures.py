@@ -13,6 +13,7 @@ from .expansion import RunSpec
 from .records import finite
 from .schema import Study
 
+
 def _axis_label(study: Study, name: str) -> str:
     return f"{name} (x nominal)" if name in study.relative else name
 

@@ -10,8 +10,14 @@ from typing import Any, Sequence
 
 from ..scenarios.binding import bind
 from ..scenarios.fmu_files import read_model
-from ..scenarios.schema import (PROJECT_ROOT, Scenario, ScenarioError, load_scenario,
-                                parse_scenario, with_overrides)
+from ..scenarios.schema import (
+    PROJECT_ROOT,
+    Scenario,
+    ScenarioError,
+    load_scenario,
+    parse_scenario,
+    with_overrides,
+)
 from .expansion import RunSpec, expand, nominal_values
 from .records import canonical, finite, plain, sha256_bytes
 from .schema import Study, StudyError, fault_target

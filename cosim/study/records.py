@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+
 def canonical(x: Any) -> str:
     return json.dumps(x, sort_keys=True, separators=(",", ":"), allow_nan=False)
 

@@ -2,16 +2,14 @@
 from __future__ import annotations
 
 import hashlib
+import math
 import os
 import tempfile
 import threading
 import time as _time
-import warnings
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Mapping
-
-import numpy as np
 
 from ..scenarios.binding import bind
 from ..scenarios.schema import FmuSpec, Scenario
@@ -19,6 +17,7 @@ from .aggregation import classify, flatten_metrics
 from .expansion import RunSpec
 from .records import one_line
 from .schema import Divergence
+
 
 @dataclass(frozen=True)
 class RunTask:
@@ -54,23 +53,20 @@ class _Deadline:
             raise RunTimeout(f"timeout after {self.seconds:g} s")
 
 
-def _y_stats(out_dir: Path, scenario: Scenario) -> dict[str, Any] | None:
-    from ..recorder import read_result
-
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # an empty result.csv (failed at initialisation)
-            res = read_result(out_dir)
-    except Exception:
+def y_stats(summary: Mapping[str, Any]) -> dict[str, Any] | None:
+    """``{"max_abs_y": float | None, "finite": bool}`` over the whole run (commissioning
+    included), from the run's summary (``max_abs_y``, computed while the rows streamed); None
+    when the summary has no such figure (``y`` not recorded)."""
+    if "max_abs_y" in summary:
+        m = summary["max_abs_y"]
+    elif "max_abs_y" in (summary.get("metrics") or {}):
+        m = summary["metrics"]["max_abs_y"]
+    else:
         return None
-    if scenario.metrics.y not in (res.dtype.names or ()):
-        return None
-    y = np.asarray(res[scenario.metrics.y], dtype=float)
-    if y.size == 0:
+    if m is None:
         return {"max_abs_y": None, "finite": True}
-    fin = np.isfinite(y)
-    return {"max_abs_y": float(np.max(np.abs(y[fin]))) if fin.any() else None,
-            "finite": bool(fin.all())}
+    m = float(m)
+    return {"max_abs_y": m if math.isfinite(m) else None, "finite": math.isfinite(m)}
 
 
 def execute_run(task: RunTask, work_dir: Path | None = None) -> dict[str, Any]:
@@ -87,7 +83,8 @@ def execute_run(task: RunTask, work_dir: Path | None = None) -> dict[str, Any]:
     rec: dict[str, Any] = {
         "run_id": spec.run_id, "index": spec.index, "sample": spec.sample,
         "grid_index": list(spec.grid_index), "values": dict(spec.values),
-        "controller": spec.controller, "status": "error", "message": None, "failed_instance": None, "steps_completed": 0,
+        "controller": spec.controller, "status": "error", "message": None,
+        "failed_instance": None, "steps_completed": 0,
         "steps": task.scenario.n_steps, "wall_time_s": None, "cpu_time_s": None,
         "worker": f"{os.uname().nodename}:{os.getpid()}", "metrics": {}, "summary": None,
     }
@@ -101,16 +98,16 @@ def execute_run(task: RunTask, work_dir: Path | None = None) -> dict[str, Any]:
         deadline = _Deadline(task.timeout)
         outcome, summary = run(plan, work_dir, engine=task.engine, progress=deadline)
         metrics = summary.get("metrics") or {}
-        y_stats = _y_stats(work_dir, task.scenario)
+        stats = y_stats(summary)
         status, message = classify(outcome.status, outcome.message, deadline.fired, metrics,
-                                   y_stats, task.divergence)
+                                   stats, task.divergence)
         if status == "timeout":
             message = (f"no result within {task.timeout:g} s (stopped after "
                        f"{outcome.steps_completed} of {task.scenario.n_steps} steps)")
         rec.update(status=status, message=message, failed_instance=outcome.failed_instance,
                    steps_completed=outcome.steps_completed,
                    metrics={**flatten_metrics(metrics),
-                            "max_abs_y": (y_stats or {}).get("max_abs_y"),   # whole run
+                            "max_abs_y": (stats or {}).get("max_abs_y"),   # whole run
                             "real_time_factor": summary.get("real_time_factor")},
                    summary=summary)
     except Exception as exc:  # setup failures (bind, unwritable temp dir ...) are the run's

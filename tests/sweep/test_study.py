@@ -228,3 +228,27 @@ def test_a_study_may_set_the_communication_step(sweep_fmus, tmp_path):
         study(step=0.0)
     with pytest.raises(StudyError, match="whole number of steps"):
         base_scenario(study_of(step=0.003, grid={"plant.m_p": [1.0, 2.0]}))
+
+
+def test_a_run_takes_max_abs_y_from_its_summary(payload_scenario, tmp_path):
+    """The study's max |y| (whole run, commissioning included) is the run summary's
+    ``max_abs_y``, computed while the rows streamed: the same float as max |y| of result.csv,
+    and what the divergence bound is checked against."""
+    from cosim.recorder import read_result
+    from cosim.scenarios.schema import load_scenario, with_overrides
+    from cosim.study.expansion import RunSpec
+    from cosim.study.worker import RunTask, execute_run
+
+    sc = with_overrides(load_scenario(payload_scenario), stop_time=1.0)
+    spec = RunSpec("probe", 0, (), None, ())
+
+    def run(bounds: Divergence, out):
+        return execute_run(RunTask(spec, sc, "fmpy", 600.0, bounds, ()), work_dir=out)
+
+    rec = run(Divergence(), tmp_path / "a")
+    assert rec["status"] == "ok", rec["message"]
+    assert "max_abs_y" in rec["summary"] or "max_abs_y" in rec["summary"]["metrics"]
+    y = read_result(tmp_path / "a")["y"]
+    assert rec["metrics"]["max_abs_y"] == float(np.max(np.abs(y))) > 0
+    low = run(Divergence(max_abs_y=0.5 * rec["metrics"]["max_abs_y"]), tmp_path / "b")
+    assert low["status"] == "diverged" and "max |y| = " in low["message"]
