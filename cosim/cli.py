@@ -261,7 +261,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from .compare import CONTROLLERS, compare
+    from .compare import compare
+    from .scenarios.controllers import CONTROLLERS
     from .scenarios.schema import load_scenario, parse_set, with_overrides
 
     names = [n.strip() for n in args.controllers.split(",") if n.strip()]

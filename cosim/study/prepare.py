@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from ..scenarios.binding import bind
+from ..scenarios.controllers import CONTROLLERS, for_controller
 from ..scenarios.fmu_files import read_model
 from ..scenarios.schema import (
     PROJECT_ROOT,
@@ -51,8 +52,6 @@ class Prepared:
         sc = replace(sc, faults=tuple(faults))
         sha = dict(self.fmu_sha)
         if spec.controller != "nfbc":
-            from ..compare import CONTROLLERS, for_controller
-
             try:
                 sc, _ = for_controller(sc, CONTROLLERS[spec.controller], fmu_path=self.anchor_fmu)
             except ScenarioError as exc:
@@ -132,11 +131,9 @@ def base_scenario(study: Study, root: Path | None = None,
 
 
 def anchor_fmu_path(study: Study, root: Path | None = None) -> Path | None:
-    """The FMU of the study's anchor controller (``dist/...`` of cosim.compare), or None."""
+    """The FMU of the study's anchor controller (``dist/...`` of cosim.scenarios.controllers), or None."""
     if not study.anchor:
         return None
-    from ..compare import CONTROLLERS
-
     path = Path(root or PROJECT_ROOT) / CONTROLLERS[study.anchor].fmu
     read_model(path, f"{study.anchor} anchor")   # a one-line error when it is missing
     return path

@@ -19,7 +19,8 @@ Schema (every key optional unless marked)::
     timeout   = 3600.0           # [s] wall-clock limit of one run
     metric    = "rms_e"          # the summary metric of study.json's worst case and the figures
     anchor    = "exact"          # also run every sample with this baseline controller of
-                                 # cosim.compare (the exact-model anchor is told the plant):
+                                 # cosim.scenarios.controllers (the exact-model anchor is told
+                                 # the plant):
                                  # study.json then has its figures and the ratios to them
 
     [[faults]]                   # sensor faults added to the base scenario's (cosim.faults;
@@ -132,7 +133,7 @@ class Study:
     divergence: Divergence = field(default_factory=Divergence)
     faults: tuple[dict, ...] = ()  # [[faults]] tables added to the base scenario's
     step: float | None = None      # overrides the base scenario's communication step
-    anchor: str | None = None  # a baseline controller of cosim.compare run on every sample
+    anchor: str | None = None  # a baseline of cosim.scenarios.controllers run on every sample
 
     @property
     def varied(self) -> tuple[str, ...]:
@@ -160,7 +161,7 @@ Positive = Annotated[float, Meta(gt=0)]
 Engine = Literal["fmpy", "libcosim"]
 Anchor = Literal["exact", "pid"]
 ENGINES = typing.get_args(Engine)
-ANCHORS = typing.get_args(Anchor)   # baseline controllers of cosim.compare
+ANCHORS = typing.get_args(Anchor)   # baseline controllers of cosim.scenarios.controllers
 _DRAW_KINDS = ("rel", "uniform", "normal", "loguniform", "integers", "choice", "seed")
 
 

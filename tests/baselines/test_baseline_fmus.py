@@ -199,7 +199,7 @@ def test_exact_fmu_refuses_a_fixed_plant_parameter_change_and_a_wrong_order(dist
 
 
 def test_exact_fmu_exposes_the_plant_parameters_as_the_plant_fmus_do(dist, unpacked):
-    from cosim.compare import _TOLD_PREFIX, TOLD_PLANTS
+    from cosim.scenarios.controllers import _TOLD_PREFIX, TOLD_PLANTS
     from fmu_src.exact_fmu import PLANTS
 
     _, md = unpacked(dist / "ExactModelController.fmu")

@@ -9,10 +9,11 @@ import pytest
 
 from cosim import metrics
 from cosim.cli import main
-from cosim.compare import CONTROLLERS, compare, for_controller
+from cosim.compare import compare
 from cosim.pid_tuning import simulate_pid
 from cosim.recorder import read_result
 from cosim.scenarios.binding import bind
+from cosim.scenarios.controllers import CONTROLLERS, for_controller
 from cosim.scenarios.schema import load_scenario, parse_scenario, with_overrides
 
 

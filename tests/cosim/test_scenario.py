@@ -252,3 +252,43 @@ def test_relative_events_scale_the_start_value(standins, write_scenario):
     bad = text.replace('scale = { "controller.K" = 3.0 }', 'scale = { "controller.K" = "x" }')
     with pytest.raises(ScenarioError, match="must be a number"):
         load_scenario(write_scenario(bad, standins, name="bad.toml"))
+
+
+# --- layout -----------------------------------------------------------------------------------
+
+def _imports(package: str) -> dict[str, set[str]]:
+    """Every project module each module of ``package`` imports (function-level imports too)."""
+    import ast
+
+    out = {}
+    folder = PROJECT_ROOT / package.replace(".", "/")
+    for path in sorted(folder.glob("*.py")):
+        name = package if path.stem == "__init__" else f"{package}.{path.stem}"
+        base = name.split(".") if path.stem == "__init__" else name.split(".")[:-1]
+        found = set()
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.Import):
+                found |= {a.name for a in node.names}
+            elif isinstance(node, ast.ImportFrom):
+                mod = node.module or ""
+                if node.level:
+                    mod = ".".join(base[:len(base) - node.level + 1] + ([mod] if mod else []))
+                found |= {mod} | {f"{mod}.{a.name}" for a in node.names}
+        out[name] = {m for m in found if m.split(".")[0] in ("cosim", "fmu_src", "plant_model")}
+    return out
+
+
+def test_scenarios_and_studies_import_one_way_without_cycles():
+    scen, study = _imports("cosim.scenarios"), _imports("cosim.study")
+    upward = ("cosim.study", "cosim.cli", "cosim.compare", "cosim.master", "cosim.engine")
+    for mod, deps in scen.items():
+        assert not [d for d in deps if d.startswith(upward)], mod
+    for mod, deps in study.items():
+        assert not [d for d in deps if d.startswith(("cosim.cli", "cosim.compare"))], mod
+    graph = {m: {d for d in deps if d in scen or d in study} for m, deps in {**scen, **study}.items()}
+
+    def reaches(a: str, b: str, seen: set[str]) -> bool:
+        return any(d == b or (d not in seen and not seen.add(d) and reaches(d, b, seen))
+                   for d in graph[a])
+
+    assert [m for m in graph if reaches(m, m, set())] == []
