@@ -6,9 +6,9 @@ forbidden, constraints as ``msgspec.Meta``); :func:`convert` turns a table into 
 rewrites msgspec's ``ValidationError`` (``Expected `float`, got `str` - at `$.stop_time```) into
 the project's one-line form (``paper.toml: 'stop_time' must be a number, got string '10'``). A
 Struct may set a class variable ``needs`` (``"needs both 'from' and 'to'"``), said when one of its
-required keys is missing. Non-finite floats are refused by :func:`check_finite`; what a type
-cannot say (a name of the form ``instance.variable``, rules between keys) the schemas check after
-the conversion.
+required keys is missing, or ``hints`` (key -> what it is), added to the message. Non-finite
+floats are refused by :func:`check_finite`; what a type cannot say (a name of the form
+``instance.variable``, rules between keys) the schemas check after the conversion.
 """
 from __future__ import annotations
 
@@ -188,9 +188,11 @@ def _message(msg: str, data: Any, type_: Any, ctx: str, key: str, where: str | N
         needs = getattr(_strip(t), "needs", None)
         if needs:
             return f"{ctx}: {here} {needs}"
+        hint = getattr(_strip(t), "hints", {}).get(u[1])
+        tail = f" ({hint})" if hint else ""
         if here == "the top level":
-            return f"{ctx}: missing required key '{u[1]}'"
-        return f"{ctx}: {here} needs '{u[1]}'"
+            return f"{ctx}: missing required key '{u[1]}'{tail}"
+        return f"{ctx}: {here} needs '{u[1]}'{tail}"
     if (u := re.fullmatch(r"Invalid enum value (.+)", what)):
         return f"{ctx}: '{k}' must be {_expected(t)}, got {u[1]}"
     if (u := re.fullmatch(r"Expected `([^`]+)`, got `([^`]+)`", what)):

@@ -131,7 +131,8 @@ def base_scenario(study: Study, root: Path | None = None,
 
 
 def anchor_fmu_path(study: Study, root: Path | None = None) -> Path | None:
-    """The FMU of the study's anchor controller (``dist/...`` of cosim.scenarios.controllers), or None."""
+    """The FMU of the study's anchor controller (``dist/...``, cosim.scenarios.controllers), or
+    None."""
     if not study.anchor:
         return None
     path = Path(root or PROJECT_ROOT) / CONTROLLERS[study.anchor].fmu

@@ -63,7 +63,7 @@ import tomllib
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, ClassVar, Literal
 
 import msgspec
 import numpy as np
@@ -166,6 +166,7 @@ _DRAW_KINDS = ("rel", "uniform", "normal", "loguniform", "integers", "choice", "
 
 
 class _StudyFile(Struct, forbid_unknown_fields=True, kw_only=True):
+    hints: ClassVar[dict[str, str]] = {"scenario": "a scenario name or path"}
     description: str = ""
     scenario: Annotated[str, Meta(min_length=1)]   # a scenario name or a path to a .toml file
     stop_time: float | None = None
