@@ -26,6 +26,8 @@ from .expansion import RunSpec
 from .records import finite
 from .schema import Divergence, Study
 
+__all__ = ["STATUSES", "SUMMARISED", "PERCENTILES", "classify", "flatten_metrics", "aggregate"]
+
 STATUSES = ("ok", "diverged", "error", "timeout", "crashed")
 SUMMARISED = ("rms_e", "max_abs_e", "max_abs_u", "chatter_rms_du", "max_abs_y")
 PERCENTILES = (5, 25, 50, 75, 95)

@@ -15,6 +15,8 @@ from .records import one_line, sha256_bytes
 from .schema import Study, StudyError
 from .worker import dask_execute, probe
 
+__all__ = ["run_study"]
+
 # tqdm's own format: "<study>:  40%|####      | 8/20 runs done, failed=1 [00:12<00:18]"
 _BAR_FORMAT = ("{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} runs done{postfix} "
                "[{elapsed}<{remaining}]")

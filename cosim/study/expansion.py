@@ -17,6 +17,8 @@ from ..scenarios.schema import Scenario
 from .records import canonical
 from .schema import Draw, Study, StudyError, fault_target
 
+__all__ = ["RunSpec", "run_id", "draw_value", "expand", "nominal_values"]
+
 
 @dataclass(frozen=True)
 class RunSpec:

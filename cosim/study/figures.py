@@ -13,6 +13,8 @@ from .expansion import RunSpec
 from .records import finite
 from .schema import Study
 
+__all__ = ["make_figures"]
+
 
 def _axis_label(study: Study, name: str) -> str:
     return f"{name} (x nominal)" if name in study.relative else name

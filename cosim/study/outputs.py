@@ -25,6 +25,8 @@ from .records import one_line, plain, sha256_bytes
 from .schema import StudyError
 from .tables import table, write_table
 
+__all__ = ["read_journal", "Outputs", "check_out_dir", "snapshot_fmus"]
+
 
 def read_journal(path: Path) -> list[dict]:
     """The records of ``runs.jsonl``; a torn last line (the process was killed) is dropped."""

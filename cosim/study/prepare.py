@@ -24,6 +24,8 @@ from .records import canonical, finite, plain, sha256_bytes
 from .schema import Study, StudyError, fault_target
 from .worker import RunTask
 
+__all__ = ["Prepared", "base_scenario", "anchor_fmu_path", "prepare"]
+
 
 @dataclass
 class Prepared:

@@ -10,8 +10,11 @@ from typing import Any
 
 import numpy as np
 
+__all__ = ["canonical", "plain", "finite", "one_line", "sha256_bytes"]
+
 
 def canonical(x: Any) -> str:
+    """Compact JSON text with sorted keys: equal values give equal text (ids, fingerprints)."""
     return json.dumps(x, sort_keys=True, separators=(",", ":"), allow_nan=False)
 
 
@@ -33,12 +36,15 @@ def plain(x: Any) -> Any:
 
 
 def finite(x: Any) -> bool:
+    """Is ``x`` a finite number (not a boolean)?"""
     return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
 
 
 def one_line(x: Any) -> str:
+    """``str(x)`` with every run of whitespace (newlines too) made one space."""
     return " ".join(str(x).split())
 
 
 def sha256_bytes(data: bytes) -> str:
+    """Hex SHA-256 of ``data``."""
     return hashlib.sha256(data).hexdigest()

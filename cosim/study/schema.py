@@ -72,6 +72,12 @@ from msgspec import Meta, Struct
 from ..scenarios.schema import ScenarioError, resolve_scenario
 from ..scenarios.validation import check_finite, convert, type_name
 
+__all__ = [
+    "STUDY_DIR", "DEFAULT_TIMEOUT", "StudyError", "Axis", "Draw", "Divergence", "Study",
+    "ENGINES", "ANCHORS", "fault_target", "resolve_study", "list_studies", "load_study",
+    "parse_study"
+]
+
 STUDY_DIR = Path(__file__).resolve().parents[1] / "studies"   # cosim/studies/
 DEFAULT_TIMEOUT = 3600.0
 _SEED_MAX = 2**31 - 1

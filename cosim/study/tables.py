@@ -10,6 +10,8 @@ from typing import Any, Mapping, Sequence
 from .expansion import RunSpec
 from .schema import Study
 
+__all__ = ["table", "write_table"]
+
 _FIXED_COLS = ("run_id", "index", "sample")
 _STATUS_COLS = ("status", "message", "failed_instance", "steps_completed", "steps",
                 "wall_time_s", "cpu_time_s", "worker")

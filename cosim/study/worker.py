@@ -18,6 +18,8 @@ from .expansion import RunSpec
 from .records import one_line
 from .schema import Divergence
 
+__all__ = ["RunTask", "RunTimeout", "y_stats", "execute_run", "dask_execute", "probe"]
+
 
 @dataclass(frozen=True)
 class RunTask:
