@@ -12,7 +12,7 @@ from .fmu_files import ModelInfo, read_model
 from .ordering import gauss_seidel_order, steps_before_consumers
 from .schema import Scenario, ScenarioError
 
-__all__ = ["VarRef", "ScheduledEvent", "Plan", "bind"]
+__all__ = ["VarRef", "ScheduledEvent", "Plan", "bind", "fits"]
 
 
 @dataclass(frozen=True)
@@ -74,21 +74,25 @@ _PY_TYPES = {"Real": "number", "Integer": "integer", "Enumeration": "integer",
              "Boolean": "boolean", "String": "string"}
 
 
-def _coerce(ctx: str, ref: VarRef, value: Any) -> Any:
-    t = ref.type
-    ok = (
+def fits(fmi_type: str, value: Any) -> bool:
+    """Can ``value`` (a TOML number, boolean or string) be set on a variable of ``fmi_type``?"""
+    t = fmi_type
+    return (
         (t == "Real" and isinstance(value, (int, float)) and not isinstance(value, bool))
         or (t in ("Integer", "Enumeration") and isinstance(value, int)
             and not isinstance(value, bool))
         or (t == "Boolean" and isinstance(value, bool))
         or (t == "String" and isinstance(value, str))
     )
-    if not ok:
+
+
+def _coerce(ctx: str, ref: VarRef, value: Any) -> Any:
+    t = ref.type
+    if not fits(t, value):
         raise ScenarioError(f"{ctx}: {ref.qualified} is {t}, so its value must be "
                             f"{'a' if t != 'Integer' else 'an'} {_PY_TYPES.get(t, t)}, "
                             f"got {value!r}")
     return float(value) if t == "Real" else value
-
 
 
 def _check_sampled_controllers(ctx, sc, models, by_name, start, conns) -> int:

@@ -8,7 +8,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Sequence
 
-from ..scenarios.binding import bind
+from ..scenarios.binding import bind, fits
 from ..scenarios.controllers import CONTROLLERS, for_controller
 from ..scenarios.fmu_files import read_model
 from ..scenarios.schema import (
@@ -89,12 +89,7 @@ def _check_value_types(plan: Any, study: Study, runs: Sequence[RunSpec]) -> None
         ref = refs[name]
         for spec in runs:
             v = spec.value_map[name]
-            ok = ((ref.type == "Real" and isinstance(v, (int, float)) and not isinstance(v, bool))
-                  or (ref.type in ("Integer", "Enumeration") and isinstance(v, int)
-                      and not isinstance(v, bool))
-                  or (ref.type == "Boolean" and isinstance(v, bool))
-                  or (ref.type == "String" and isinstance(v, str)))
-            if not ok:
+            if not fits(ref.type, v):
                 raise StudyError(f"'{name}' is {ref.type}, so its values must match; run "
                                  f"{spec.index} gets {v!r}")
 

@@ -252,3 +252,17 @@ def test_a_run_takes_max_abs_y_from_its_summary(payload_scenario, tmp_path):
     assert rec["metrics"]["max_abs_y"] == float(np.max(np.abs(y))) > 0
     low = run(Divergence(max_abs_y=0.5 * rec["metrics"]["max_abs_y"]), tmp_path / "b")
     assert low["status"] == "diverged" and "max |y| = " in low["message"]
+
+
+def test_varied_values_must_fit_their_variables_type(payload_scenario):
+    """A value the variable cannot take is refused before anything runs, naming run and value."""
+    from cosim.study.prepare import base_scenario, prepare
+
+    st = parse_study({"scenario": str(payload_scenario), "grid": {"plant.m_p": [1.0, "heavy"]}},
+                     name="t")
+    with pytest.raises(StudyError, match="'plant.m_p' is Real, so its values must match; run 1 "
+                                         "gets 'heavy'"):
+        prepare(st, base_scenario(st))
+    ok = parse_study({"scenario": str(payload_scenario), "grid": {"plant.m_p": [1, 2.5]}},
+                     name="t")
+    assert [r.value_map["plant.m_p"] for r in prepare(ok, base_scenario(ok)).runs] == [1, 2.5]
