@@ -216,6 +216,9 @@ class _Event(Struct, forbid_unknown_fields=True, kw_only=True):
 
 
 class _Fault(Struct, forbid_unknown_fields=True, kw_only=True):
+    hints: ClassVar[dict[str, str]] = {
+        "connection": "'a.out -> b.in'", "quantization": "counts per revolution; 0: none",
+        "dropouts": "[[start_time, samples], ...]", "freeze": "[start_time, duration]"}
     connection: str = ""
     noise_std: Annotated[float, Meta(ge=0)] = 0.0
     seed: Count = 0
@@ -238,6 +241,7 @@ class _Metrics(Struct, forbid_unknown_fields=True, kw_only=True):
 
 
 class _ScenarioFile(Struct, forbid_unknown_fields=True, kw_only=True):
+    hints: ClassVar[dict[str, str]] = {"order": "instance names"}
     description: str = ""
     start_time: float = 0.0
     stop_time: float

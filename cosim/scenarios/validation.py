@@ -6,8 +6,8 @@ forbidden, constraints as ``msgspec.Meta``); :func:`convert` turns a table into 
 rewrites msgspec's ``ValidationError`` (``Expected `float`, got `str` - at `$.stop_time```) into
 the project's one-line form (``paper.toml: 'stop_time' must be a number, got string '10'``). A
 Struct may set a class variable ``needs`` (``"needs both 'from' and 'to'"``), said when one of its
-required keys is missing, or ``hints`` (key -> what it is), added to the message. Non-finite
-floats are refused by :func:`check_finite`; what a type cannot say (a name of the form
+required keys is missing, and ``hints`` (key -> what it is), added to a message about that key.
+Non-finite floats are refused by :func:`check_finite`; what a type cannot say (a name of the form
 ``instance.variable``, rules between keys) the schemas check after the conversion.
 """
 from __future__ import annotations
@@ -165,9 +165,13 @@ def _message(msg: str, data: Any, type_: Any, ctx: str, key: str, where: str | N
     tokens = [(a or "", b or "") for a, b in _TOKEN.findall(path)]
     t, value = type_, data
     k = key
+    hint = None          # what the innermost named key is, from its Struct's ``hints``
     for tok in tokens:
+        if tok[0] and _is_struct(_strip(t)):
+            hint = getattr(_strip(t), "hints", {}).get(tok[0])
         t, value = _step(t, value, tok)
         k = _join(k, tok[0]) if tok[0] else f"{k}[{tok[1] or '...'}]"
+    about = f" ({hint})" if hint else ""
     if not tokens and where is not None:
         here = where
     elif not k:
@@ -197,13 +201,13 @@ def _message(msg: str, data: Any, type_: Any, ctx: str, key: str, where: str | N
         return f"{ctx}: '{k}' must be {_expected(t)}, got {u[1]}"
     if (u := re.fullmatch(r"Expected `([^`]+)`, got `([^`]+)`", what)):
         got = _MSGSPEC_NAMES.get(u[2], u[2])
-        return f"{ctx}: '{k}' must be {_expected(t)}, got {got}{shown}"
+        return f"{ctx}: '{k}' must be {_expected(t)}{about}, got {got}{shown}"
     if (u := re.fullmatch(r"Expected `([^`]+)` (.+?)(?:, got (\d+))?", what)):
         rule = _rule(u[2])
         if rule == "non-empty":
-            return f"{ctx}: '{k}' must be a non-empty {_MSGSPEC_NAMES.get(u[1], u[1])}"
+            return f"{ctx}: '{k}' must be a non-empty {_MSGSPEC_NAMES.get(u[1], u[1])}{about}"
         if rule.startswith("of length"):
             n = f" of {len(value)}" if isinstance(value, (list, dict)) else ""
-            return f"{ctx}: '{k}' must be {_expected(t)}, got {type_name(value)}{n}"
-        return f"{ctx}: '{k}' must be {rule}, got{shown or ' ' + type_name(value)}"
+            return f"{ctx}: '{k}' must be {_expected(t)}{about}, got {type_name(value)}{n}"
+        return f"{ctx}: '{k}' must be {rule}{about}, got{shown or ' ' + type_name(value)}"
     return f"{ctx}: '{k}': {what}" if k else f"{ctx}: {what}"

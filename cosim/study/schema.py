@@ -172,7 +172,8 @@ _DRAW_KINDS = ("rel", "uniform", "normal", "loguniform", "integers", "choice", "
 
 
 class _StudyFile(Struct, forbid_unknown_fields=True, kw_only=True):
-    hints: ClassVar[dict[str, str]] = {"scenario": "a scenario name or path"}
+    hints: ClassVar[dict[str, str]] = {"scenario": "a scenario name or path",
+                                       "metric": "the name of a summary metric"}
     description: str = ""
     scenario: Annotated[str, Meta(min_length=1)]   # a scenario name or a path to a .toml file
     stop_time: float | None = None
@@ -199,12 +200,16 @@ class _RandomHead(Struct, kw_only=True):      # [random]'s own keys; the others 
 
 
 class _AxisTable(Struct, forbid_unknown_fields=True, kw_only=True):
+    hints: ClassVar[dict[str, str]] = {"linspace": "[start, stop, n]", "relative": "factors"}
     values: Annotated[list[Scalar], Meta(min_length=1)] | None = None
     linspace: tuple[float, float, Annotated[int, Meta(ge=1)]] | None = None   # start, stop, n
     relative: bool = False
 
 
 class _DrawTable(Struct, forbid_unknown_fields=True, kw_only=True):
+    hints: ClassVar[dict[str, str]] = {
+        "rel": "a fraction: 0.3 is +-30 %", "uniform": "[lo, hi]", "normal": "[mean, std]",
+        "loguniform": "[lo, hi]", "integers": "[lo, hi]", "seed": "seed = true"}
     rel: float | None = None
     uniform: tuple[float, float] | None = None
     normal: tuple[float, float] | None = None

@@ -99,6 +99,24 @@ def test_structural_errors_are_one_line_and_name_the_problem(text, fragment):
     assert fragment in error_of(parse, text)
 
 
+FAULT = "stop_time = 1.0\n[[faults]]\nconnection = 'plant.y -> controller.y'\n"
+
+
+@pytest.mark.parametrize("text, message", [
+    (FAULT + "seed = -1", "t: 'faults[0].seed' must be >= 0, got -1"),
+    (FAULT + "freeze = [1.0]",
+     "t: 'faults[0].freeze' must be an array of 2 values ([start_time, duration]), got array of 1"),
+    (FAULT + "dropouts = [[1.0, 0]]",
+     "t: 'faults[0].dropouts[0][1]' must be >= 1 ([[start_time, samples], ...]), got 0"),
+    (FAULT + "lag = 1", "t: unknown key 'lag' in faults[0] (allowed: connection, dropouts, "
+                        "freeze, noise_std, quantization, seed)"),
+    (FAULT + "noise_std = inf", "t: 'faults[0].noise_std' must be finite, got inf"),
+    ("stop_time = 1.0\nevents = 3", "t: 'events' must be an array of tables, got integer 3"),
+])
+def test_type_errors_name_file_key_path_value_and_rule(text, message):
+    assert error_of(parse, text) == message
+
+
 def test_event_keys_may_be_quoted_or_dotted():
     sc = parse("stop_time = 1.0\n[[events]]\ntime = 0.5\nset = { plant.m_p = 4.0, "
                "'plant.x[1]' = 0.1 }")

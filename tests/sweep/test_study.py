@@ -99,6 +99,23 @@ def test_schema_errors_are_one_line(data, message):
     assert message in str(ei.value) and "\n" not in str(ei.value)
 
 
+@pytest.mark.parametrize("spec, message", [
+    ({"grid": {"plant.k": {"linspace": [1, 2, 0]}}},
+     "t: 'plant.k.linspace[2]' must be >= 1 ([start, stop, n]), got 0"),
+    ({"random": {"samples": 2, "seed": 1, "plant.k": {"uniform": [1]}}},
+     "t: 'plant.k.uniform' must be an array of 2 values ([lo, hi]), got array of 1"),
+    ({"random": {"samples": 2, "seed": 1, "plant.k": {"rel": 0.3, "spread": 1}}},
+     "t: unknown key 'spread' in [random] 'plant.k' (allowed: choice, integers, loguniform, "
+     "normal, rel, relative, seed, uniform)"),
+    ({"grid": {"plant.k": [1.0]}, "divergence": {"max_abs_e": -1.0}},
+     "t: 'divergence.max_abs_e' must be > 0, got -1.0"),
+])
+def test_type_errors_name_key_path_value_and_rule(spec, message):
+    with pytest.raises(StudyError) as ei:
+        study(**spec)
+    assert str(ei.value) == message
+
+
 def test_relative_without_nominal_is_refused():
     st = study(grid={"plant.k": {"values": [1.0], "relative": True}})
     with pytest.raises(StudyError, match="no nominal value"):
