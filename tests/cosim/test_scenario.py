@@ -303,7 +303,8 @@ def test_scenarios_and_studies_import_one_way_without_cycles():
         assert not [d for d in deps if d.startswith(upward)], mod
     for mod, deps in study.items():
         assert not [d for d in deps if d.startswith(("cosim.cli", "cosim.compare"))], mod
-    graph = {m: {d for d in deps if d in scen or d in study} for m, deps in {**scen, **study}.items()}
+    both = {**scen, **study}
+    graph = {m: {d for d in deps if d in both} for m, deps in both.items()}
 
     def reaches(a: str, b: str, seen: set[str]) -> bool:
         return any(d == b or (d not in seen and not seen.add(d) and reaches(d, b, seen))
