@@ -40,7 +40,7 @@ def cmd_build(args: argparse.Namespace) -> int:
         from cosim.build import FMU_SPECS, build_fmus
     except ImportError as exc:
         raise UsageError(f"the FMU builder is not available: {exc}") from None
-    from .scenario import PROJECT_ROOT
+    from .scenarios.schema import PROJECT_ROOT
 
     if args.config is not None or args.name is not None:
         return _build_for_config(args, PROJECT_ROOT)
@@ -125,7 +125,7 @@ def cmd_fmu_python(args: argparse.Namespace) -> int:
 
 
 def cmd_list(args: argparse.Namespace) -> int:
-    from .scenario import list_scenarios
+    from .scenarios.schema import list_scenarios
 
     items = list_scenarios()
     width = max((len(n) for n, _ in items), default=0)
@@ -135,7 +135,8 @@ def cmd_list(args: argparse.Namespace) -> int:
 
 
 def cmd_validate(args: argparse.Namespace) -> int:
-    from .scenario import DEFAULT_FMUS, PROJECT_ROOT, ScenarioError, read_model
+    from .scenarios.fmu_files import read_model
+    from .scenarios.schema import DEFAULT_FMUS, PROJECT_ROOT, ScenarioError
 
     paths = [Path(p) for p in args.fmus] or [PROJECT_ROOT / p for p in DEFAULT_FMUS.values()]
     for p in paths:  # broken files are input errors, reported before any validation output
@@ -155,25 +156,6 @@ def cmd_validate(args: argparse.Namespace) -> int:
         else:
             print(f"{p}: ok")
     return EXIT_FAILED if bad else EXIT_OK
-
-
-class _Bar:
-    """tqdm progress bar that appears only once a run has taken more than two seconds."""
-
-    def __init__(self, total: int, label: str):
-        from tqdm import tqdm
-
-        self._bar = tqdm(total=total, desc=label, unit="step", delay=2.0, mininterval=0.5,
-                         leave=False, file=sys.stderr, dynamic_ncols=True)
-        self._done = 0
-
-    def __call__(self, k: int, n: int) -> None:
-        if k - self._done >= 50 or k == n:
-            self._bar.update(k - self._done)
-            self._done = k
-
-    def close(self) -> None:
-        self._bar.close()
 
 
 class _StopBetweenSteps:
@@ -226,7 +208,8 @@ class _StopBetweenSteps:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from .scenario import bind, load_scenario, parse_set, with_overrides
+    from .scenarios.binding import bind
+    from .scenarios.schema import load_scenario, parse_set, with_overrides
 
     sc = load_scenario(args.scenario)
     sets = [parse_set(s) for s in args.set or ()]
@@ -246,15 +229,18 @@ def cmd_run(args: argparse.Namespace) -> int:
     bar = None
     if not args.quiet:
         try:
-            bar = _Bar(sc.n_steps, sc.name)
+            from tqdm import tqdm
         except ImportError:  # tqdm is optional: no progress bar without it
-            bar = None
+            tqdm = None
+        if tqdm is not None:  # shown once a run has taken more than two seconds
+            bar = tqdm(total=sc.n_steps, desc=sc.name, unit="step", delay=2.0, mininterval=0.5,
+                       miniters=50, leave=False, file=sys.stderr, dynamic_ncols=True)
     stop = _StopBetweenSteps()
 
     def progress(k: int, n: int) -> None:
         stop.check()
         if bar is not None:
-            bar(k, n)
+            bar.update(k - bar.n)
 
     try:
         with stop:
@@ -275,8 +261,9 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from .compare import CONTROLLERS, compare
-    from .scenario import load_scenario, parse_set, with_overrides
+    from .compare import compare
+    from .scenarios.controllers import CONTROLLERS
+    from .scenarios.schema import load_scenario, parse_set, with_overrides
 
     names = [n.strip() for n in args.controllers.split(",") if n.strip()]
     if not names:
@@ -305,7 +292,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
 def cmd_sweep(args: argparse.Namespace) -> int:
     import signal
 
-    from .sweep import load_study, run_study
+    from .study.execution import run_study
+    from .study.schema import load_study
 
     if args.scheduler is not None and args.workers is not None:
         raise UsageError("--workers sizes the local cluster; with --scheduler the cluster "
@@ -483,7 +471,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from .scenario import ScenarioError
+    from .scenarios.schema import ScenarioError
 
     try:
         return int(args.execute(args))

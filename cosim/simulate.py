@@ -51,7 +51,7 @@ class Scenario:
     plant_model : str  a key of :data:`PLANTS`
     noise_std : float  [rad]  white measurement noise on y (0: none)
     quantization : int  counts per revolution of an encoder on y, after the noise (0: none)
-    sensor_faults : tuple of cosim.engine.faults.SensorFault
+    sensor_faults : tuple of cosim.scenarios.faults.SensorFault
         Applied after noise and quantization, in order (freeze, dropouts ...; their
         connection is ignored).
     seed : int

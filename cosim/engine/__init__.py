@@ -1,4 +1,4 @@
-"""The engine: runs a :class:`cosim.scenario.Plan` and records it.
+"""The engine: runs a :class:`cosim.scenarios.binding.Plan` and records it.
 
 ``base`` (outcome, failure, progress), ``instance`` (one FMPy slave and its prepared calls),
 ``algorithms`` (Gauss-Seidel, Jacobi, sample offsets), ``fmpy_engine`` and ``libcosim_engine`` (the

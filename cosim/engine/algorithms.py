@@ -13,7 +13,7 @@ import operator
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
-from ..scenario import Plan, VarRef
+from ..scenarios.binding import Plan, VarRef
 from .instance import Batch, FmuInstance
 
 __all__ = ["Wiring", "wiring", "transfer_into", "transfer_jacobi", "read_row",

@@ -3,7 +3,7 @@
 Split as in libcosim: *execution* (:class:`cosim.engine.instance.FmuInstance`, one FMU2Slave with
 its logger), *algorithm* (:mod:`cosim.engine.algorithms`: Gauss-Seidel, Jacobi), *observer*
 (:class:`cosim.engine.recorder.CsvRecorder`) and *manipulator* (timed parameter events of the
-:class:`cosim.scenario.Plan`), driven by :func:`run_fmpy`. :func:`cosim.engine.run.run` drives
+:class:`cosim.scenarios.binding.Plan`), driven by :func:`run_fmpy`. :func:`cosim.engine.run.run` drives
 this engine or the libcosim one (:mod:`cosim.engine.libcosim_engine`) and writes ``result.csv`` and
 ``summary.json``.
 
@@ -22,7 +22,7 @@ the row shows each FMU's values as its consumers saw them: an FMU that feeds a l
 order (the sampled controller) is read after its ``doStep``, every other FMU (the plant) just
 before it. A row is written once complete, so a failing ``doStep`` keeps the row of ``t_k`` only
 if nothing still had to be read after it.
-The order is the scenario's ``order`` or derived from the connections (cosim.scenario.bind): an
+The order is the scenario's ``order`` or derived from the connections (cosim.scenarios.binding.bind): an
 FMU whose output is discrete (sampled) or may feed through from its inputs steps before the FMUs
 it feeds; one whose output is continuous and declared free of input dependencies (a plant), or
 that has no inputs, steps after them, so that they read its value of ``t_k``.
@@ -44,7 +44,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from ..scenario import Plan, VarRef
+from ..scenarios.binding import Plan, VarRef
 from .algorithms import (early_readers, gauss_seidel_step, post_step_readers, read_row,
                          transfer_into, transfer_jacobi, wiring)
 from .base import Progress, RunFailure, RunOutcome, one_line

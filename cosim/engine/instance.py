@@ -16,7 +16,8 @@ import tempfile
 from pathlib import Path
 from typing import Any, Callable
 
-from ..scenario import ModelInfo, VarRef
+from ..scenarios.binding import VarRef
+from ..scenarios.fmu_files import ModelInfo
 from .base import FMI2_ERROR, FMI2_FATAL, RunFailure, one_line
 
 from fmpy.fmi1 import FMICallException

@@ -1,4 +1,4 @@
-"""The same :class:`cosim.scenario.Plan` run through libcosim (libcosimpy), Jacobi-style.
+"""The same :class:`cosim.scenarios.binding.Plan` run through libcosim (libcosimpy), Jacobi-style.
 
 libcosim's fixed-step algorithm steps every FMU from ``t_k`` on the others' outputs of ``t_k``
 and transfers outputs to inputs after the step, which is exactly :mod:`cosim.engine.fmpy_engine`'s Jacobi
@@ -35,7 +35,8 @@ import tempfile
 from contextlib import contextmanager
 from typing import Any, Iterator
 
-from ..scenario import Plan, ScenarioError, VarRef
+from ..scenarios.binding import Plan, VarRef
+from ..scenarios.schema import ScenarioError
 from .base import Progress, RunFailure, RunOutcome, one_line
 from .instance import release_loaded_libraries
 

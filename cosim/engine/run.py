@@ -1,6 +1,6 @@
 """The run driver: a plan, an engine, ``result.csv``, ``summary.json`` and ``messages.log``.
 
-:func:`run` executes a :class:`cosim.scenario.Plan` with the FMPy engine
+:func:`run` executes a :class:`cosim.scenarios.binding.Plan` with the FMPy engine
 (:mod:`cosim.engine.fmpy_engine`) or the libcosim engine (:mod:`cosim.engine.libcosim_engine`),
 rows streaming to the recorder (:mod:`cosim.engine.recorder`); :func:`summarise` makes the content
 of ``summary.json`` from the recorder's columns and the outcome.
@@ -12,7 +12,8 @@ import time as _time
 from pathlib import Path
 from typing import Any
 
-from ..scenario import Plan, ScenarioError
+from ..scenarios.binding import Plan
+from ..scenarios.schema import ScenarioError
 from .algorithms import sample_offsets
 from .base import Progress, RunOutcome, status_label, write_messages
 

@@ -9,10 +9,12 @@ import pytest
 
 from cosim.engine import metrics
 from cosim.cli import main
-from cosim.compare import CONTROLLERS, compare, for_controller
+from cosim.compare import compare
 from cosim.pid_tuning import simulate_pid
 from cosim.engine.recorder import read_result
-from cosim.scenario import bind, load_scenario, parse_scenario, with_overrides
+from cosim.scenarios.binding import bind
+from cosim.scenarios.controllers import CONTROLLERS, for_controller
+from cosim.scenarios.schema import load_scenario, parse_scenario, with_overrides
 
 
 @pytest.fixture(scope="module")

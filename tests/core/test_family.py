@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from cosim.engine import metrics
-from cosim.engine.faults import SensorFault
+from cosim.scenarios.faults import SensorFault
 from cosim.simulate import SCENARIOS, Scenario, simulate
 from fmu_src.core.config_file import default_config
 from fmu_src.core.errors import ControllerError

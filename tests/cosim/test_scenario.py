@@ -3,8 +3,10 @@ import tomllib
 
 import pytest
 
-from cosim.scenario import (PROJECT_ROOT, ScenarioError, bind, gauss_seidel_order, list_scenarios,
-                            load_scenario, parse_scenario, parse_set, with_overrides)
+from cosim.scenarios.binding import bind
+from cosim.scenarios.ordering import gauss_seidel_order
+from cosim.scenarios.schema import (PROJECT_ROOT, ScenarioError, list_scenarios, load_scenario,
+                                    parse_scenario, parse_set, with_overrides)
 
 from conftest import loop_text
 
@@ -95,6 +97,24 @@ def test_time_grid_from_step_count():
 ])
 def test_structural_errors_are_one_line_and_name_the_problem(text, fragment):
     assert fragment in error_of(parse, text)
+
+
+FAULT = "stop_time = 1.0\n[[faults]]\nconnection = 'plant.y -> controller.y'\n"
+
+
+@pytest.mark.parametrize("text, message", [
+    (FAULT + "seed = -1", "t: 'faults[0].seed' must be >= 0, got -1"),
+    (FAULT + "freeze = [1.0]",
+     "t: 'faults[0].freeze' must be an array of 2 values ([start_time, duration]), got array of 1"),
+    (FAULT + "dropouts = [[1.0, 0]]",
+     "t: 'faults[0].dropouts[0][1]' must be >= 1 ([[start_time, samples], ...]), got 0"),
+    (FAULT + "lag = 1", "t: unknown key 'lag' in faults[0] (allowed: connection, dropouts, "
+                        "freeze, noise_std, quantization, seed)"),
+    (FAULT + "noise_std = inf", "t: 'faults[0].noise_std' must be finite, got inf"),
+    ("stop_time = 1.0\nevents = 3", "t: 'events' must be an array of tables, got integer 3"),
+])
+def test_type_errors_name_file_key_path_value_and_rule(text, message):
+    assert error_of(parse, text) == message
 
 
 def test_event_keys_may_be_quoted_or_dotted():
@@ -250,3 +270,44 @@ def test_relative_events_scale_the_start_value(standins, write_scenario):
     bad = text.replace('scale = { "controller.K" = 3.0 }', 'scale = { "controller.K" = "x" }')
     with pytest.raises(ScenarioError, match="must be a number"):
         load_scenario(write_scenario(bad, standins, name="bad.toml"))
+
+
+# --- layout -----------------------------------------------------------------------------------
+
+def _imports(package: str) -> dict[str, set[str]]:
+    """Every project module each module of ``package`` imports (function-level imports too)."""
+    import ast
+
+    out = {}
+    folder = PROJECT_ROOT / package.replace(".", "/")
+    for path in sorted(folder.glob("*.py")):
+        name = package if path.stem == "__init__" else f"{package}.{path.stem}"
+        base = name.split(".") if path.stem == "__init__" else name.split(".")[:-1]
+        found = set()
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.Import):
+                found |= {a.name for a in node.names}
+            elif isinstance(node, ast.ImportFrom):
+                mod = node.module or ""
+                if node.level:
+                    mod = ".".join(base[:len(base) - node.level + 1] + ([mod] if mod else []))
+                found |= {mod} | {f"{mod}.{a.name}" for a in node.names}
+        out[name] = {m for m in found if m.split(".")[0] in ("cosim", "fmu_src", "plant_model")}
+    return out
+
+
+def test_scenarios_and_studies_import_one_way_without_cycles():
+    scen, study = _imports("cosim.scenarios"), _imports("cosim.study")
+    upward = ("cosim.study", "cosim.cli", "cosim.compare", "cosim.engine")
+    for mod, deps in scen.items():
+        assert not [d for d in deps if d.startswith(upward)], mod
+    for mod, deps in study.items():
+        assert not [d for d in deps if d.startswith(("cosim.cli", "cosim.compare"))], mod
+    both = {**scen, **study}
+    graph = {m: {d for d in deps if d in both} for m, deps in both.items()}
+
+    def reaches(a: str, b: str, seen: set[str]) -> bool:
+        return any(d == b or (d not in seen and not seen.add(d) and reaches(d, b, seen))
+                   for d in graph[a])
+
+    assert [m for m in graph if reaches(m, m, set())] == []

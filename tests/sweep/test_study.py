@@ -1,4 +1,4 @@
-"""The study schema and the pure functions of cosim.sweep (no Dask; one test reads the session's FMUs)."""
+"""The study schema and the pure functions of cosim.study (no Dask; one test reads the session's FMUs)."""
 from __future__ import annotations
 
 import json
@@ -7,9 +7,12 @@ import math
 import numpy as np
 import pytest
 
-from cosim.sweep import (STUDY_DIR, Divergence, StudyError, aggregate, classify, draw_value,
-                         expand, fault_target, flatten_metrics, list_studies, load_study,
-                         parse_study, read_journal, run_id, table)
+from cosim.study.aggregation import aggregate, classify, flatten_metrics
+from cosim.study.expansion import draw_value, expand, run_id
+from cosim.study.outputs import read_journal
+from cosim.study.schema import (STUDY_DIR, Divergence, StudyError, fault_target, list_studies,
+                                load_study, parse_study)
+from cosim.study.tables import table
 
 
 def study(**kw):
@@ -94,6 +97,23 @@ def test_schema_errors_are_one_line(data, message):
     with pytest.raises(StudyError) as ei:
         parse_study(data, name="t")
     assert message in str(ei.value) and "\n" not in str(ei.value)
+
+
+@pytest.mark.parametrize("spec, message", [
+    ({"grid": {"plant.k": {"linspace": [1, 2, 0]}}},
+     "t: 'plant.k.linspace[2]' must be >= 1 ([start, stop, n]), got 0"),
+    ({"random": {"samples": 2, "seed": 1, "plant.k": {"uniform": [1]}}},
+     "t: 'plant.k.uniform' must be an array of 2 values ([lo, hi]), got array of 1"),
+    ({"random": {"samples": 2, "seed": 1, "plant.k": {"rel": 0.3, "spread": 1}}},
+     "t: unknown key 'spread' in [random] 'plant.k' (allowed: choice, integers, loguniform, "
+     "normal, rel, relative, seed, uniform)"),
+    ({"grid": {"plant.k": [1.0]}, "divergence": {"max_abs_e": -1.0}},
+     "t: 'divergence.max_abs_e' must be > 0, got -1.0"),
+])
+def test_type_errors_name_key_path_value_and_rule(spec, message):
+    with pytest.raises(StudyError) as ei:
+        study(**spec)
+    assert str(ei.value) == message
 
 
 def test_relative_without_nominal_is_refused():
@@ -204,8 +224,8 @@ def test_draw_value_relative_needs_nominal():
 
 def test_a_study_may_set_the_communication_step(sweep_fmus, tmp_path):
     """`step` overrides the base scenario's (e.g. a grid over controller.T needs h = T/n of each)."""
-    from cosim.scenario import SCENARIO_DIR
-    from cosim.sweep import base_scenario
+    from cosim.scenarios.schema import SCENARIO_DIR
+    from cosim.study.prepare import base_scenario
 
     # paper-payload (-10 .. 40 s) on the session's FMUs (a clean clone has no dist/)
     text = (SCENARIO_DIR / "paper-payload.toml").read_text(encoding="utf-8")
@@ -225,3 +245,41 @@ def test_a_study_may_set_the_communication_step(sweep_fmus, tmp_path):
         study(step=0.0)
     with pytest.raises(StudyError, match="whole number of steps"):
         base_scenario(study_of(step=0.003, grid={"plant.m_p": [1.0, 2.0]}))
+
+
+def test_a_run_takes_max_abs_y_from_its_summary(payload_scenario, tmp_path):
+    """The study's max |y| (whole run, commissioning included) is the run summary's
+    ``max_abs_y``, computed while the rows streamed: the same float as max |y| of result.csv,
+    and what the divergence bound is checked against."""
+    from cosim.engine.recorder import read_result
+    from cosim.scenarios.schema import load_scenario, with_overrides
+    from cosim.study.expansion import RunSpec
+    from cosim.study.worker import RunTask, execute_run
+
+    sc = with_overrides(load_scenario(payload_scenario), stop_time=1.0)
+    spec = RunSpec("probe", 0, (), None, ())
+
+    def run(bounds: Divergence, out):
+        return execute_run(RunTask(spec, sc, "fmpy", 600.0, bounds, ()), work_dir=out)
+
+    rec = run(Divergence(), tmp_path / "a")
+    assert rec["status"] == "ok", rec["message"]
+    assert "max_abs_y" in rec["summary"] or "max_abs_y" in rec["summary"]["metrics"]
+    y = read_result(tmp_path / "a")["y"]
+    assert rec["metrics"]["max_abs_y"] == float(np.max(np.abs(y))) > 0
+    low = run(Divergence(max_abs_y=0.5 * rec["metrics"]["max_abs_y"]), tmp_path / "b")
+    assert low["status"] == "diverged" and "max |y| = " in low["message"]
+
+
+def test_varied_values_must_fit_their_variables_type(payload_scenario):
+    """A value the variable cannot take is refused before anything runs, naming run and value."""
+    from cosim.study.prepare import base_scenario, prepare
+
+    st = parse_study({"scenario": str(payload_scenario), "grid": {"plant.m_p": [1.0, "heavy"]}},
+                     name="t")
+    with pytest.raises(StudyError, match="'plant.m_p' is Real, so its values must match; run 1 "
+                                         "gets 'heavy'"):
+        prepare(st, base_scenario(st))
+    ok = parse_study({"scenario": str(payload_scenario), "grid": {"plant.m_p": [1, 2.5]}},
+                     name="t")
+    assert [r.value_map["plant.m_p"] for r in prepare(ok, base_scenario(ok)).runs] == [1, 2.5]
