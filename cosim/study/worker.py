@@ -178,6 +178,6 @@ def probe() -> dict[str, Any]:
     """Run on a worker before the study: can it import what the runs need?"""
     import fmpy  # noqa: F401
 
-    from .. import master  # noqa: F401
+    from ..engine import run  # noqa: F401
 
     return {"pid": os.getpid(), "fmpy": fmpy.__version__}
