@@ -73,11 +73,9 @@ def _nfbc_run(scenario: Path, out: Path, figures: bool) -> dict:
 
 def _in_process(scenario: str, root: Path, out: Path) -> float:
     """Engine wall of one run in this process (``summary.json`` ``wall_time_s``)."""
-    try:
-        from cosim.engine.run import run
-    except ImportError:                      # the layout before cosim/engine/
-        from cosim.engine.run import run
-    from cosim.scenario import bind, load_scenario
+    from cosim.engine.run import run
+    from cosim.scenarios.binding import bind
+    from cosim.scenarios.schema import load_scenario
 
     plan = bind(load_scenario(scenario, root=root))
     outcome, summary = run(plan, out)
@@ -87,10 +85,8 @@ def _in_process(scenario: str, root: Path, out: Path) -> float:
 
 
 def _make_figures():
-    try:
-        from cosim.engine.figures import make_figures
-    except ImportError:
-        from cosim.engine.figures import make_figures
+    from cosim.engine.figures import make_figures
+
     return make_figures
 
 
