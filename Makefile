@@ -17,8 +17,11 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(PY) -m cosim.demo --out runs
 
+# The suite on TEST_WORKERS processes (pytest-xdist), a test file's tests in one of them (their
+# module fixtures computed once); the project's FMUs are built once for all (tests/conftest.py).
+TEST_WORKERS ?= 2
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 # memcheck on the reference importer fmusim running the plant FMU (tests/fmu/valgrind_fmusim.py)
 valgrind: $(STAMP)

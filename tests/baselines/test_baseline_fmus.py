@@ -68,7 +68,7 @@ def test_pid_fmu_in_closed_loop_equals_the_core(dist, instantiate):
     assert inst.get("y_d", "e", "I", "D") == [out[k] for k in ("y_d", "e", "I", "D")]
     # the master's time of the last sample, and the start of tracking on that clock
     assert inst.get("t", "tracking_start") == [(n - 1) * T, cfg.commissioning_time]
-    assert inst.fmu.getInteger([inst.vars["phase"].valueReference]) == [1]
+    assert inst.fmu.getInteger([inst.variables["phase"].valueReference]) == [1]
     assert inst.get("Kp", "u_max") == [TUNED["default"].Kp, TUNED["default"].u_max]
 
 

@@ -8,7 +8,7 @@ import pytest
 
 from cosim.cli import main
 
-from conftest import loop_text
+from nfbc_testing.loops import loop_text
 
 ROOT = Path(__file__).resolve().parents[2]
 

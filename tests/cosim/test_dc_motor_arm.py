@@ -10,12 +10,8 @@ from cosim.scenario import bind, load_scenario
 
 
 @pytest.fixture(scope="module")
-def dc_run(tmp_path_factory):
-    from cosim.build import build_fmu
-
-    root = tmp_path_factory.mktemp("project_dc")
-    for name in ("controller", "dc_motor"):
-        build_fmu(name, root / "dist")
+def dc_run(project_dist, tmp_path_factory):
+    root = project_dist("controller", "dc_motor", name="project_dc")
     out = tmp_path_factory.mktemp("dc-motor-arm")
     plan = bind(load_scenario("dc-motor-arm", root=root))
     assert plan.order == ("controller", "plant")

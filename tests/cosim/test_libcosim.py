@@ -6,7 +6,7 @@ from cosim.master import run
 from cosim.recorder import read_result
 from cosim.scenario import ScenarioError, bind, load_scenario
 
-from conftest import loop_text
+from nfbc_testing.loops import loop_text
 
 pytest.importorskip("libcosimpy")
 

@@ -14,7 +14,7 @@ from cosim.master import run
 from cosim.recorder import CsvRecorder, read_result
 from cosim.scenario import bind, load_scenario, with_overrides
 
-from conftest import loop_text
+from nfbc_testing.loops import loop_text
 
 X0, R, H = 0.2, 1.0, 0.01
 

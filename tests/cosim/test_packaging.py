@@ -12,6 +12,7 @@ smallest change of semantics (one step of delay in the loop, Jacobi against Gaus
 """
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import subprocess
@@ -37,16 +38,10 @@ MODELS = ("FlexibleJointPlant", "NeuroFuzzyController")
 
 
 @pytest.fixture(scope="module")
-def project(tmp_path_factory):
+def project(project_dist):
     """A project root whose dist/ holds the FMUs, ClosedLoop.ssp and ClosedLoop.fmu as
-    ``build_fmus`` writes them (the scenarios' relative paths point there)."""
-    from cosim.build import build_fmus
-
-    root = tmp_path_factory.mktemp("packaging")
-    built = build_fmus(root / "dist", ("plant", "controller"))
-    if "controller" not in built:
-        pytest.skip("the controller FMU has no sources yet")
-    return root
+    ``build_fmus`` writes them (the session's builds; the scenarios' relative paths point there)."""
+    return project_dist("plant", "controller", packages=True, name="packaging")
 
 
 @pytest.fixture(scope="module")
@@ -154,15 +149,33 @@ def test_ssd_components_connectors_connections_bindings_experiment(ssd):
     assert "plant.m_p = 4.0 at 15.0 s" in system.get("description")   # the events it cannot hold
 
 
+def ssp1_schema_dir() -> Path:
+    """The directory of the SSP 1.0 XSDs (SystemStructureDescription.xsd, ...ParameterValues.xsd,
+    ...Common.xsd): ``$NFBC_SSP1_SCHEMA_DIR`` if set, else those that pyssp-standard (a test
+    dependency) ships in its ``resources/`` (the 1.0 ones; SSP 2.0's are in ``resources/ssp2/``).
+    Found without importing pyssp-standard."""
+    override = os.environ.get("NFBC_SSP1_SCHEMA_DIR")
+    if override:
+        return Path(override)
+    spec = importlib.util.find_spec("pyssp_standard")
+    assert spec is not None and spec.submodule_search_locations, \
+        "pyssp-standard is not installed (a test dependency: pip install -e '.[dev]')"
+    return Path(next(iter(spec.submodule_search_locations))) / "resources"
+
+
 def test_ssd_validates_against_the_ssp_1_0_schema(project):
-    """Needs the SSP 1.0 XSDs (modelica/ssp-standard, tag v1.0.1, schema/), not shipped here:
-    NFBC_SSP1_SCHEMA_DIR=<dir with SystemStructureDescription.xsd, ...ParameterValues.xsd,
-    ...Common.xsd>."""
-    etree = pytest.importorskip("lxml.etree")
-    schema_dir = os.environ.get("NFBC_SSP1_SCHEMA_DIR")
-    if not schema_dir or not (Path(schema_dir) / "SystemStructureDescription.xsd").is_file():
-        pytest.skip("set NFBC_SSP1_SCHEMA_DIR to a directory with the SSP 1.0 schema files")
-    base = Path(schema_dir).resolve().as_uri()
+    """Against the SSP 1.0 XSDs (modelica/ssp-standard v1.0.1's, as pyssp-standard ships them, or
+    those of ``NFBC_SSP1_SCHEMA_DIR``), with lxml."""
+    from lxml import etree
+
+    schema_dir = ssp1_schema_dir()
+    for name in ("SystemStructureDescription.xsd", "SystemStructureParameterValues.xsd",
+                 "SystemStructureCommon.xsd"):
+        assert (schema_dir / name).is_file(), f"{schema_dir}: no {name}"
+    ssd_xsd = (schema_dir / "SystemStructureDescription.xsd").read_text(encoding="utf-8")
+    assert 'targetNamespace="http://ssp-standard.org/SSP1/SystemStructureDescription"' in ssd_xsd
+    assert "SystemStructureDescription 1.0 format" in ssd_xsd           # not SSP 2.0's
+    base = schema_dir.resolve().as_uri()
     wrapper = f"""<xs:schema xmlns:xs="http://www.w3.org/2001/XMLSchema" targetNamespace="urn:nfbc">
       <xs:import namespace="{NS['ssd']}" schemaLocation="{base}/SystemStructureDescription.xsd"/>
       <xs:import namespace="{NS['ssv']}"

@@ -8,14 +8,10 @@ from cosim.scenario import bind, load_scenario, with_overrides
 
 
 @pytest.fixture(scope="session")
-def project_root(tmp_path_factory):
-    """A directory with dist/ holding freshly built project FMUs (the scenarios' relative paths)."""
-    build = pytest.importorskip("cosim.build")
-    root = tmp_path_factory.mktemp("project")
-    built = build.build_fmus(root / "dist", ("plant", "controller"))
-    if "controller" not in built:
-        pytest.skip("the controller FMU has no sources yet")
-    return root
+def project_root(project_dist):
+    """A directory with dist/ holding the session's project FMUs (the scenarios' relative paths),
+    as ``build_fmus`` of the plant and the controller writes it."""
+    return project_dist("plant", "controller", packages=True)
 
 
 @pytest.mark.parametrize("name", ["paper-payload", "paper-100s"])

@@ -6,7 +6,7 @@ import pytest
 from cosim.scenario import (PROJECT_ROOT, ScenarioError, bind, gauss_seidel_order, list_scenarios,
                             load_scenario, parse_scenario, parse_set, with_overrides)
 
-from conftest import loop_text
+from nfbc_testing.loops import loop_text
 
 
 def parse(text: str, **kw):

@@ -1,25 +1,25 @@
-"""Shared fixtures of the FMU tests: the FMUs are built once per session into a temporary directory
-(never into the working tree), and instances are created through FMPy with a logger that keeps the
-FMU's messages."""
+"""Shared fixtures of the FMU tests: the session's FMUs (tests/conftest.py) in a temporary directory
+(never the working tree), and instances created through FMPy with a logger that keeps the FMU's
+messages (``nfbc_testing.instances``)."""
 from __future__ import annotations
 
 import subprocess
 import sys
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
 from fmpy import extract, read_model_description
-from fmpy import fmi2
-from fmpy.fmi2 import FMU2Slave
 
-from cosim.build import build_fmus
+from nfbc_testing.instances import instantiate as new_instance
 
 
 @pytest.fixture(scope="session")
-def fmus(tmp_path_factory) -> dict[str, Path]:
-    """``{"plant": path, "controller": path}``; the controller only once its sources exist."""
-    return build_fmus(tmp_path_factory.mktemp("dist"))
+def fmus(project_builds, tmp_path_factory) -> dict[str, Path]:
+    """``{"plant": path, "controller": path}``, with ClosedLoop.ssp and ClosedLoop.fmu beside
+    them (the session's builds, copied: ``build_fmus`` of both)."""
+    built = project_builds.dist(tmp_path_factory.mktemp("dist"), ("plant", "controller"),
+                                packages=True)
+    return {name: built[name] for name in ("plant", "controller")}
 
 
 @pytest.fixture(scope="session")
@@ -29,49 +29,13 @@ def plant_fmu(fmus) -> Path:
 
 @pytest.fixture(scope="session")
 def controller_fmu(fmus) -> Path:
-    if "controller" not in fmus:
-        pytest.skip("fmu_src/controller_fmu.py does not exist yet")
     return fmus["controller"]
 
 
 @pytest.fixture(scope="session")
-def pid_fmu(fmus) -> Path:
-    """The PID baseline FMU, built next to the others (for tests common to both controllers)."""
-    from cosim.build import build_fmu
-
-    return build_fmu("pid", fmus["plant"].parent)
-
-
-@dataclass
-class Instance:
-    """An FMPy co-simulation instance with its value references and captured log messages."""
-
-    fmu: FMU2Slave
-    vr: dict[str, int]
-    logs: list[tuple[int, str, str]] = field(default_factory=list)
-    _callbacks: object = None  # the ctypes callbacks must outlive the instance
-    freed: bool = False
-
-    def free(self):
-        if not self.freed:
-            self.freed = True
-            self.fmu.fmi2FreeInstance(self.fmu.component)
-
-    def set(self, **values):
-        for name, value in values.items():
-            self.fmu.setReal([self.vr[name]], [float(value)])
-
-    def get(self, *names) -> list[float]:
-        return self.fmu.getReal([self.vr[n] for n in names])
-
-    def messages(self, min_status=0) -> str:
-        return "\n".join(m for status, _, m in self.logs if status >= min_status)
-
-    def initialize(self, start_time=0.0, **start_values):
-        self.fmu.setupExperiment(startTime=start_time)
-        self.fmu.enterInitializationMode()
-        self.set(**start_values)
-        self.fmu.exitInitializationMode()
+def pid_fmu(fmus, project_builds) -> Path:
+    """The PID baseline FMU, next to the others (for tests common to both controllers)."""
+    return project_builds.dist(fmus["plant"].parent, ("pid",))["pid"]
 
 
 @pytest.fixture(scope="session")
@@ -86,31 +50,18 @@ def unzipped(fmus, tmp_path_factory):
 
 @pytest.fixture
 def instantiate(unzipped, request, tmp_path_factory):
-    """Factory: ``instantiate("plant", name="p1")`` -> an instantiated :class:`Instance`
-    (loggingOn, messages kept in ``Instance.logs``); freed at the end of the test. ``"pid"``
-    builds the PID baseline FMU on first use (fixture ``pid_fmu``)."""
+    """Factory: ``instantiate("plant", name="p1")`` -> an instantiated
+    :class:`nfbc_testing.instances.Instance` (loggingOn, messages kept in ``Instance.logs``);
+    freed at the end of the test. ``"pid"`` unpacks the PID baseline FMU on first use (fixture
+    ``pid_fmu``)."""
     created = []
 
-    def make(which="plant", name="instance", logging_on=True) -> Instance:
+    def make(which="plant", name="instance", logging_on=True):
         if which not in unzipped:
             path = request.getfixturevalue(f"{which}_fmu")
             directory = extract(str(path), unzipdir=str(tmp_path_factory.mktemp(f"unzip_{which}")))
             unzipped[which] = (directory, read_model_description(str(path)))
-        directory, md = unzipped[which]
-        logs: list = []
-
-        def logger(env, instance_name, status, category, message):
-            text = message.decode("utf-8", "replace") if message else ""
-            logs.append((status, (category or b"").decode(), text))
-
-        callbacks = fmi2.fmi2CallbackFunctions()
-        callbacks.logger = fmi2.fmi2CallbackLoggerTYPE(logger)
-        callbacks.allocateMemory = fmi2.fmi2CallbackAllocateMemoryTYPE(fmi2.calloc)
-        callbacks.freeMemory = fmi2.fmi2CallbackFreeMemoryTYPE(fmi2.free)
-        fmu = FMU2Slave(guid=md.guid, unzipDirectory=directory,
-                        modelIdentifier=md.coSimulation.modelIdentifier, instanceName=name)
-        fmu.instantiate(callbacks=callbacks, loggingOn=logging_on)
-        inst = Instance(fmu, {v.name: v.valueReference for v in md.modelVariables}, logs, callbacks)
+        inst = new_instance(*unzipped[which], name, logging_on)
         created.append(inst)
         return inst
 

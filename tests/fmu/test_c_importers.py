@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cosim.build import FMU_SPECS, build_fmus
+from cosim.build import FMU_SPECS
 from fmu_src.core.configs import default_config
 
 REPO = Path(__file__).resolve().parents[2]
@@ -56,12 +56,12 @@ def clean_env() -> dict[str, str]:
 
 
 @pytest.fixture(scope="module")
-def dist(tmp_path_factory) -> dict[str, Path]:
-    """Every FMU of ``nfbc build`` (with ClosedLoop.fmu), built into a temporary dist/ (once the
-    importers are known to be there)."""
+def dist(project_builds, tmp_path_factory) -> dict[str, Path]:
+    """Every FMU of ``nfbc build`` (with ClosedLoop.fmu), the session's builds in a temporary
+    dist/ (once the importers are known to be there)."""
     tool("fmusim"), tool("fmuCheck.linux64")
     out = tmp_path_factory.mktemp("dist")
-    build_fmus(out, tuple(FMU_SPECS))
+    project_builds.dist(out, tuple(FMU_SPECS), packages=True)
     built = {p.stem: p for p in out.glob("*.fmu")}
     assert sorted(built) == sorted(STOP), "a new FMU needs a stop time here"
     return built

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from fmpy import extract, fmi2, read_model_description
-from fmpy.fmi2 import FMU2Slave
+from fmpy import extract, read_model_description
 from fmpy.fmi1 import FMICallException
 from fmpy.validation import validate_fmu
 
+from nfbc_testing.instances import instantiate as new_instance
 from plant_model import dc_motor_arm as dc
 
 T = 0.01
@@ -17,36 +17,9 @@ STATE = ["x[1]", "x[2]", "x[3]"]
 FMI2_ERROR = 3
 
 
-class Instance:
-    """An FMPy instance with value references by name and the messages it logged."""
-
-    def __init__(self, fmu, vr, logs, callbacks):
-        self.fmu, self.vr, self.logs, self._callbacks = fmu, vr, logs, callbacks
-
-    def set(self, **values):
-        for name, value in values.items():
-            self.fmu.setReal([self.vr[name]], [float(value)])
-
-    def get(self, *names):
-        return self.fmu.getReal([self.vr[n] for n in names])
-
-    def messages(self, min_status=0):
-        return "\n".join(m for status, _, m in self.logs if status >= min_status)
-
-    def initialize(self):
-        self.fmu.setupExperiment(startTime=0.0)
-        self.fmu.enterInitializationMode()
-        self.fmu.exitInitializationMode()
-
-    def free(self):
-        self.fmu.fmi2FreeInstance(self.fmu.component)
-
-
 @pytest.fixture(scope="module")
-def dc_fmu(tmp_path_factory):
-    from cosim.build import build_fmu
-
-    return build_fmu("dc_motor", tmp_path_factory.mktemp("dist_dc"))
+def dc_fmu(project_builds, tmp_path_factory):
+    return project_builds.dist(tmp_path_factory.mktemp("dist_dc"), ("dc_motor",))["dc_motor"]
 
 
 @pytest.fixture(scope="module")
@@ -58,24 +31,10 @@ def dc_unzipped(dc_fmu, tmp_path_factory):
 @pytest.fixture
 def dc_instance(dc_unzipped):
     """Factory of instances (loggingOn, messages kept), freed at the end of the test."""
-    directory, md = dc_unzipped
     created = []
 
     def make(name="dc"):
-        logs: list = []
-
-        def logger(env, instance_name, status, category, message):
-            logs.append((status, (category or b"").decode(),
-                         message.decode("utf-8", "replace") if message else ""))
-
-        callbacks = fmi2.fmi2CallbackFunctions()
-        callbacks.logger = fmi2.fmi2CallbackLoggerTYPE(logger)
-        callbacks.allocateMemory = fmi2.fmi2CallbackAllocateMemoryTYPE(fmi2.calloc)
-        callbacks.freeMemory = fmi2.fmi2CallbackFreeMemoryTYPE(fmi2.free)
-        fmu = FMU2Slave(guid=md.guid, unzipDirectory=directory,
-                        modelIdentifier=md.coSimulation.modelIdentifier, instanceName=name)
-        fmu.instantiate(callbacks=callbacks, loggingOn=True)
-        inst = Instance(fmu, {v.name: v.valueReference for v in md.modelVariables}, logs, callbacks)
+        inst = new_instance(*dc_unzipped, name)
         created.append(inst)
         return inst
 

@@ -71,9 +71,9 @@ def _drive(fmu: Path, n_x: int, tmp_path: Path) -> dict:
 
 @pytest.mark.parametrize("name,module,n_x,substeps", [
     ("plant", flexible_joint, 4, 20), ("dc_motor", dc_motor_arm, 3, 10)])
-def test_shipped_library_runs_without_compiler_or_cache(fmus, tmp_path, name, module, n_x,
-                                                        substeps):
-    fmu = fmus[name] if name in fmus else build_fmu(name, tmp_path / "dist")
+def test_shipped_library_runs_without_compiler_or_cache(project_builds, tmp_path, name, module,
+                                                        n_x, substeps):
+    fmu = project_builds.dist(tmp_path / "dist", (name,))[name]
     with zipfile.ZipFile(fmu) as z:
         names = set(z.namelist())
     assert "resources/fmu_src/native.py" in names
@@ -86,8 +86,8 @@ def test_shipped_library_runs_without_compiler_or_cache(fmus, tmp_path, name, mo
     assert got["x"] == _reference(module, params, n_x, substeps)
 
 
-def test_exact_model_fmu_bundles_the_loader_and_the_plant_library(tmp_path):
-    fmu = build_fmu("exact", tmp_path / "dist")
+def test_exact_model_fmu_bundles_the_loader_and_the_plant_library(project_builds):
+    fmu = project_builds.fmu("exact")
     with zipfile.ZipFile(fmu) as z:
         names = set(z.namelist())
     assert {"resources/fmu_src/native.py", "resources/plant_model/_plant.c"} <= names

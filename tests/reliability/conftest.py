@@ -1,6 +1,6 @@
-"""Fixtures of the reliability tests: the project's plant and controller FMUs built once per
-session into a temporary directory (never into the working tree), unpacked once, and an
-``instantiate`` factory (helpers in ``rel_support.py``)."""
+"""Fixtures of the reliability tests: the session's plant and controller FMUs (tests/conftest.py)
+in a temporary directory (never the working tree), unpacked once, and an ``instantiate`` factory
+(``nfbc_testing.instances``; messages from fmi2Error up by default)."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -8,15 +8,14 @@ from pathlib import Path
 import pytest
 from fmpy import extract, read_model_description
 
-from rel_support import Instance, new_instance
+from nfbc_testing.instances import FMI2_ERROR, Instance
+from nfbc_testing.instances import instantiate as new_instance
 
 
 @pytest.fixture(scope="session")
-def project_fmus(tmp_path_factory) -> dict[str, Path]:
+def project_fmus(project_builds, tmp_path_factory) -> dict[str, Path]:
     """``{"plant": path, "controller": path}``, built from the working tree."""
-    from cosim.build import build_fmus
-
-    return build_fmus(tmp_path_factory.mktemp("reliability_dist"), ("plant", "controller"))
+    return project_builds.dist(tmp_path_factory.mktemp("reliability_dist"), ("plant", "controller"))
 
 
 @pytest.fixture(scope="session")
@@ -36,7 +35,7 @@ def instantiate(unpacked):
     created: list[Instance] = []
 
     def make(which: str = "controller", name: str = "instance", logging_on: bool = True):
-        inst = new_instance(unpacked, which, name, logging_on)
+        inst = new_instance(*unpacked[which], name, logging_on, min_status=FMI2_ERROR)
         created.append(inst)
         return inst
 

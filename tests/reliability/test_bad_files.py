@@ -16,7 +16,7 @@ import pytest
 from cosim.cli import main
 from cosim.scenario import ScenarioError, read_model
 
-from rel_support import ROOT
+from nfbc_testing.instances import ROOT
 
 EVIL = "nfbc_zip_slip_evil.txt"   # the name every hostile entry tries to write
 

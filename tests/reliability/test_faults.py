@@ -12,12 +12,8 @@ pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
-def project_root(tmp_path_factory):
-    from cosim.build import build_fmus
-
-    root = tmp_path_factory.mktemp("faults_project")
-    build_fmus(root / "dist", ("plant", "controller"))
-    return root
+def project_root(project_dist):
+    return project_dist("plant", "controller", packages=True, name="faults_project")
 
 
 def _run(project_root, tmp_path, name):

@@ -17,7 +17,8 @@ from fmpy.fmi1 import FMICallException
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from rel_support import FMI2_DISCARD, FMI2_ERROR, finite, new_instance
+from nfbc_testing.instances import FMI2_DISCARD, FMI2_ERROR, finite
+from nfbc_testing.instances import instantiate as new_instance
 
 T = 0.01
 QUICK = {"commissioning_time": 0.0, "settle_time": 0.0}   # track from the first sample
@@ -50,7 +51,7 @@ def _step(inst, t):
 @given(ys=st.lists(AWKWARD, min_size=1, max_size=8), external=st.booleans(),
        y_refs=st.lists(AWKWARD, min_size=8, max_size=8))
 def test_any_measurement_gives_ok_or_discard_and_a_finite_u(unpacked, ys, external, y_refs):
-    inst = new_instance(unpacked, "controller", "prop")
+    inst = new_instance(*unpacked["controller"], "prop", min_status=FMI2_ERROR)
     try:
         inst.initialize(values={**QUICK, "ref_source": "external" if external else "internal"})
         k = 0
@@ -71,7 +72,7 @@ def test_any_measurement_gives_ok_or_discard_and_a_finite_u(unpacked, ys, extern
 @settings(max_examples=20, **SETTINGS)
 @given(us=st.lists(AWKWARD, min_size=1, max_size=8))
 def test_any_torque_gives_ok_or_discard_and_a_finite_plant_state(unpacked, us):
-    inst = new_instance(unpacked, "plant", "prop")
+    inst = new_instance(*unpacked["plant"], "prop", min_status=FMI2_ERROR)
     names = ["y", "x[1]", "x[2]", "x[3]", "x[4]"]
     try:
         inst.initialize()

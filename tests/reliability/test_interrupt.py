@@ -15,7 +15,7 @@ import pytest
 
 from cosim.recorder import read_result
 
-from rel_support import ROOT
+from nfbc_testing.instances import ROOT
 
 PAPER_100S = ROOT / "cosim" / "scenarios" / "paper-100s.toml"
 

@@ -19,7 +19,7 @@ import pytest
 
 from cosim.recorder import CsvRecorder, read_result
 
-from rel_support import FMI2_DISCARD, finite
+from nfbc_testing.instances import FMI2_DISCARD, finite
 
 CYCLES = r"""
 import gc, json, sys

@@ -37,7 +37,8 @@ from fmu_src.core.configs import default_config
 from fmu_src.core.errors import ConfigError, ControllerError
 from fmu_src.core.stack import Controller
 
-from rel_support import FMI2_ERROR, new_instance
+from nfbc_testing.instances import FMI2_ERROR
+from nfbc_testing.instances import instantiate as new_instance
 
 INF, NAN = math.inf, math.nan
 DEFAULT = default_config()
@@ -603,7 +604,7 @@ def _set_all(inst, values):
                       st.tuples(st.just("config"), RULES["config"].invalid)))
 def test_fmu_refuses_every_invalid_value_at_initialization(unpacked, case):
     name, value = case
-    inst = new_instance(unpacked, "controller", "invalid")
+    inst = new_instance(*unpacked["controller"], "invalid", min_status=FMI2_ERROR)
     try:
         inst.call("setupExperiment", None, 0.0)
         inst.call("enterInitializationMode")
@@ -622,7 +623,7 @@ def test_fmu_refuses_every_invalid_value_at_initialization(unpacked, case):
 @settings(max_examples=30, **FMU_SETTINGS)
 @given(values=valid_set())
 def test_fmu_initialises_every_valid_set_and_steps(unpacked, values):
-    inst = new_instance(unpacked, "controller", "valid")
+    inst = new_instance(*unpacked["controller"], "valid", min_status=FMI2_ERROR)
     try:
         inst.initialize(start_time=0.0, values=values)
         T = values.get("T", T0)

@@ -1,5 +1,5 @@
-"""Fixtures of the sweep tests: project FMUs built once per session, a base scenario pointing at
-them, and one LocalCluster of two worker processes shared by the tests."""
+"""Fixtures of the sweep tests: the session's project FMUs (tests/conftest.py), a base scenario
+pointing at them, and one LocalCluster of two worker processes shared by the tests."""
 from __future__ import annotations
 
 import re
@@ -14,14 +14,9 @@ HERE = Path(__file__).parent
 
 
 @pytest.fixture(scope="session")
-def sweep_fmus(tmp_path_factory) -> dict[str, Path]:
-    """The project's FMUs, freshly built (never the working tree's dist/)."""
-    from cosim.build import build_fmus
-
-    built = build_fmus(tmp_path_factory.mktemp("sweep_dist"), ("plant", "controller"))
-    if "controller" not in built:
-        pytest.skip("the controller FMU has no sources yet")
-    return built
+def sweep_fmus(project_builds, tmp_path_factory) -> dict[str, Path]:
+    """The session's builds of the project's FMUs (never the working tree's dist/)."""
+    return project_builds.dist(tmp_path_factory.mktemp("sweep_dist"), ("plant", "controller"))
 
 
 @pytest.fixture(scope="session")

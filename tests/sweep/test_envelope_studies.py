@@ -22,14 +22,9 @@ SAMPLES = 12
 
 
 @pytest.fixture(scope="module")
-def family_root(tmp_path_factory) -> Path:
+def family_root(project_dist) -> Path:
     """A project root whose dist/ holds the plant, controller and exact-model FMUs."""
-    from cosim.build import build_fmu
-
-    root = tmp_path_factory.mktemp("family_project")
-    for name in ("plant", "controller", "exact"):
-        build_fmu(name, root / "dist")
-    return root
+    return project_dist("plant", "controller", "exact", name="family_project")
 
 
 def _short(name: str, tmp_path: Path):
