@@ -43,6 +43,9 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
+from packaging.requirements import Requirement
+from packaging.utils import canonicalize_name
+
 REPO = Path(__file__).resolve().parents[1]
 
 __all__ = ["FMU_SPECS", "FmuSpec", "build_fmus", "build_fmu", "build_config_controller",
@@ -201,12 +204,10 @@ def _one_line(exc: BaseException) -> str:
 def _requirements(spec: FmuSpec) -> str:
     """Requirement lines for ``spec``, with the version bounds of pyproject.toml."""
     with open(REPO / "pyproject.toml", "rb") as f:
-        declared = tomllib.load(f)["project"]["dependencies"]
-    lines = []
-    for name in spec.requirements:
-        match = [d for d in declared if d.split(">")[0].split("=")[0].split("<")[0].strip() == name]
-        lines.append(match[0] if match else name)
-    return "\n".join(lines) + "\n"
+        declared = {canonicalize_name(Requirement(d).name): d
+                    for d in tomllib.load(f)["project"]["dependencies"]}
+    return "".join(declared.get(canonicalize_name(name), name) + "\n"
+                   for name in spec.requirements)
 
 
 def _stage(spec: FmuSpec, staging: Path) -> tuple[Path, list[Path]]:

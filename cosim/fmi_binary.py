@@ -37,6 +37,8 @@ import zipfile
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 
+from packaging.requirements import Requirement
+
 REPO = Path(__file__).resolve().parents[1]
 SOURCE = REPO / "fmu_src" / "fmi2_python.c"
 CONFIG_NAME = "python.cfg"
@@ -216,14 +218,10 @@ def install(fmu: str | os.PathLike, model_identifier: str, binary: str | os.Path
 
 
 def _requirements(text: str) -> list[str]:
-    names = []
-    for line in text.splitlines():
-        name = line.split("#")[0].strip()
-        for sep in "<>=!~;[ ":
-            name = name.split(sep)[0]
-        if name:
-            names.append(name.lower().replace("-", "_"))
-    return names
+    """The module names to probe for the distributions of a requirements.txt (the name in lower
+    case, ``-`` as ``_``: numpy, scipy, msgspec...)."""
+    lines = (line.split("#")[0].strip() for line in text.splitlines())
+    return [Requirement(line).name.lower().replace("-", "_") for line in lines if line]
 
 
 def repoint(fmu: str | os.PathLike, python: str | os.PathLike = sys.executable,
