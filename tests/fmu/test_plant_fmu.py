@@ -272,6 +272,12 @@ def test_fmu_runs_its_own_bundled_code_and_leaves_host_modules_alone(instantiate
     import fmu_src.fmi_support as host_support
     import plant_model.flexible_joint as host_module
 
+    # The FMU's binary imports the entry module by its name once per process: an earlier test may
+    # have run another extraction of this FMU here (a co-simulation's), whose modules are then
+    # reused. Set them aside, so that this instance imports the copies unpacked in ``unzipped``.
+    for name in [n for n in sys.modules
+                 if n == "nfbc_plant_fmu" or n.startswith("_nfbc_plant_fmu__")]:
+        del sys.modules[name]
     path_before = list(sys.path)
     inst = instantiate("plant")
     inst.initialize()
