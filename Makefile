@@ -19,9 +19,12 @@ demo: $(STAMP)
 
 # The suite on TEST_WORKERS processes (pytest-xdist), a test file's tests in one of them (their
 # module fixtures computed once); the project's FMUs are built once for all (tests/conftest.py).
+# One OpenBLAS thread per process: numpy's and scipy's OpenBLAS each start a thread per core, and
+# with two test processes on two cores those threads oversubscribe them (full suite, -n 2: 314 s
+# with them, 155 s without, same load).
 TEST_WORKERS ?= 2
 test: $(STAMP)
-	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile
+	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 # memcheck on the reference importer fmusim running the plant FMU (tests/fmu/valgrind_fmusim.py)
 valgrind: $(STAMP)
