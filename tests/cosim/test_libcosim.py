@@ -7,7 +7,7 @@ from cosim.engine.recorder import read_result
 from cosim.scenarios.binding import bind
 from cosim.scenarios.schema import ScenarioError, load_scenario
 
-from conftest import loop_text
+from nfbc_testing.loops import loop_text
 
 pytest.importorskip("libcosimpy")
 

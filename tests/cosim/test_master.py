@@ -15,7 +15,7 @@ from cosim.engine.recorder import CsvRecorder, read_result
 from cosim.scenarios.binding import bind
 from cosim.scenarios.schema import load_scenario, with_overrides
 
-from conftest import loop_text
+from nfbc_testing.loops import loop_text
 
 X0, R, H = 0.2, 1.0, 0.01
 

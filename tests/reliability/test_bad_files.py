@@ -17,7 +17,7 @@ from cosim.cli import main
 from cosim.scenarios.fmu_files import read_model
 from cosim.scenarios.schema import ScenarioError
 
-from rel_support import ROOT
+from nfbc_testing.instances import ROOT
 
 EVIL = "nfbc_zip_slip_evil.txt"   # the name every hostile entry tries to write
 
