@@ -334,6 +334,9 @@ def valid_set(draw) -> dict:
     if {"y_max", "probe_y"} & set(out):
         ym = draw(st.floats(0.05, 100.0))
         out.update(y_max=ym, probe_y=draw(st.floats(0.001 * ym, 0.99 * ym)))
+    if {"probe_u0", "probe_u_max"} & set(out):   # valid alone, but probe_u0 <= probe_u_max jointly
+        u0 = draw(st.floats(1e-4, 1e3))
+        out.update(probe_u0=u0, probe_u_max=u0 * draw(st.floats(1.0, 1e3)))
     if {"excitation_omega_min", "excitation_omega_max"} & set(out):
         lo = draw(st.floats(1e-2, 100.0))
         out.update(excitation_omega_min=lo, excitation_omega_max=lo + draw(st.floats(0.0, 100.0)))
