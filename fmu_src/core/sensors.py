@@ -79,7 +79,10 @@ class SensorChecks:
         with an error naming it (the state is kept as it was).
         """
         xe, b = s.xe, self._x_bounds
-        if not (np.all(np.abs(xe) <= b) and abs(s.u) <= self.config.u_bound):
+        # element by element on Python floats: 0.9 us against 3.6 us for np.all(np.abs(xe) <= b)
+        # on these five values, every sample (a NaN fails either way)
+        if not (all(abs(v) <= w for v, w in zip(xe.tolist(), self._x_bound_list))
+                and abs(s.u) <= self.config.u_bound):
             names = self._x_names
             for j in range(len(xe)):
                 if not abs(xe[j]) <= b[j]:

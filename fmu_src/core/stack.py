@@ -149,6 +149,7 @@ class Controller(Commissioning, SensorChecks, Estimation, ChangeRestarts, Contro
         self._jac = jac
         n_obs = self.observer.n
         self._x_bounds = cfg.x_bound * (2.0 / cfg.eta) ** np.minimum(np.arange(n_obs), m)
+        self._x_bound_list = self._x_bounds.tolist()
         self._x_names = [f"x_hat[{i + 1}]" for i in range(m)] + (["sigma_hat"] if cfg.extended
                                                                   else [])
         self._all_outputs = None               # (names, reader) of outputs(), made on first use
