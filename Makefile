@@ -53,8 +53,8 @@ bench: $(STAMP)
 	$(PY) benchmarks/bench.py
 	$(PY) benchmarks/first_run.py
 
-# The family studies and the figures of the adaptive design against its targets (about 1-2 h on
-# two cores): benchmarks/envelope*/ (study.json, runs.csv, CDF figures) and benchmarks/envelope.md
+# The family studies and the figures of the adaptive design against its targets (13 min on
+# two idle cores): benchmarks/envelope*/ (study.json, runs.csv, CDF figures) and benchmarks/envelope.md
 envelope: $(STAMP)
 	$(PY) -m cosim.build --out dist
 	$(VENV)/bin/nfbc sweep envelope --workers 2 --out benchmarks/envelope --resume
