@@ -193,13 +193,22 @@ class FmuInstance:
         try:
             return fn(*args)
         except FMICallException as exc:
-            self.failed = exc.status
-            raise RunFailure(self.name, function, exc.status, t, self._call_message()) \
-                from None
+            raise self._failure(function, exc.status, t) from None
         except Exception as exc:
-            self.failed = FMI2_ERROR
-            msg = self._call_message() or one_line(exc)
-            raise RunFailure(self.name, function, None, t, msg) from None
+            raise self._failure(function, None, t, exc) from None
+
+    def _checked(self, function: str, t: float | None, fn: Callable[..., int], *args: Any) -> None:
+        """One prepared FMI call (:meth:`reader`, :meth:`writer`, :meth:`stepper`): as
+        :meth:`call`, and a returned status above fmi2Warning is a failure too."""
+        self._current = []
+        try:
+            status = fn(*args)
+        except FMICallException as exc:
+            raise self._failure(function, exc.status, t) from None
+        except Exception as exc:
+            raise self._failure(function, None, t, exc) from None
+        if status > 1:
+            raise self._failure(function, status, t)
 
     def _call_message(self) -> str:
         """The most severe (latest among equals) message logged during the failing call, after
@@ -307,30 +316,14 @@ class FmuInstance:
             name, fn, vr, n, buf, _pos = calls[0]
 
             def read(t):
-                self._current = []
-                try:
-                    status = fn(component, vr, n, buf)
-                except FMICallException as exc:
-                    raise self._failure(name, exc.status, t) from None
-                except Exception as exc:
-                    raise self._failure(name, None, t, exc) from None
-                if status > 1:
-                    raise self._failure(name, status, t)
+                self._checked(name, t, fn, component, vr, n, buf)
                 return buf[:]
             return read
 
         def read_grouped(t):
             out: list[Any] = []
             for name, fn, vr, n, buf, _pos in calls:
-                self._current = []
-                try:
-                    status = fn(component, vr, n, buf)
-                except FMICallException as exc:
-                    raise self._failure(name, exc.status, t) from None
-                except Exception as exc:
-                    raise self._failure(name, None, t, exc) from None
-                if status > 1:
-                    raise self._failure(name, status, t)
+                self._checked(name, t, fn, component, vr, n, buf)
                 out += buf
             return out
         if grouped:
@@ -365,29 +358,13 @@ class FmuInstance:
 
             def write_one(values, t):
                 buf[0] = convert(values[p])
-                self._current = []
-                try:
-                    status = fn(component, vr, 1, buf)
-                except FMICallException as exc:
-                    raise self._failure(name, exc.status, t) from None
-                except Exception as exc:
-                    raise self._failure(name, None, t, exc) from None
-                if status > 1:
-                    raise self._failure(name, status, t)
+                self._checked(name, t, fn, component, vr, 1, buf)
             return write_one
 
         def write(values, t):
             for name, fn, vr, n, buf, pos, convert in calls:
                 buf[:] = [convert(values[p]) for p in pos]
-                self._current = []
-                try:
-                    status = fn(component, vr, n, buf)
-                except FMICallException as exc:
-                    raise self._failure(name, exc.status, t) from None
-                except Exception as exc:
-                    raise self._failure(name, None, t, exc) from None
-                if status > 1:
-                    raise self._failure(name, status, t)
+                self._checked(name, t, fn, component, vr, n, buf)
         return write
 
     def stepper(self, h: float) -> Callable[[float], None]:
@@ -400,15 +377,7 @@ class FmuInstance:
         fn, component, h = functions["fmi2DoStep"], self.slave.component, float(h)
 
         def step(t):
-            self._current = []
-            try:
-                status = fn(component, t, h, fmi2True)
-            except FMICallException as exc:
-                raise self._failure("fmi2DoStep", exc.status, t) from None
-            except Exception as exc:
-                raise self._failure("fmi2DoStep", None, t, exc) from None
-            if status > 1:
-                raise self._failure("fmi2DoStep", status, t)
+            self._checked("fmi2DoStep", t, fn, component, t, h, fmi2True)
         return step
 
     def close(self) -> None:
