@@ -49,6 +49,8 @@ from packaging.utils import canonicalize_name
 
 REPO = Path(__file__).resolve().parents[1]
 # what the plant FMUs bundle of fmu_src/: the FMI layer, the C loader and the shared RK4 step
+# the table of scipy results of an FMU bundling the controller's core (fmu_src/core/discretize.py)
+LINALG_TABLE = "fmu_src/core/_linalg_table.npz"
 PLANT_FMU_SUPPORT = ("fmu_src/fmi", "fmu_src/native.py", "fmu_src/core/__init__.py",
                      "fmu_src/core/rk4.py", "fmu_src/core/rk4.h")
 
@@ -250,6 +252,9 @@ def _stage(spec: FmuSpec, staging: Path) -> tuple[Path, list[Path]]:
     for src, dst in spec.files:
         (staging / dst).parent.mkdir(parents=True, exist_ok=True)
         shutil.copy2(src, staging / dst)
+    if (staging / LINALG_TABLE).parent.is_dir() and (staging / LINALG_TABLE).with_name(
+            "discretize.py").is_file():
+        _write_linalg_table(spec, staging / LINALG_TABLE)
     class_expr = (f"_MODULE.{spec.model}" if spec.base is None else
                   f"type({spec.model!r}, (_MODULE.{spec.base},), {{'__module__': __name__}})")
     entry.write_text(_ENTRY_TEMPLATE.format(model=spec.model, target=spec.target,
@@ -258,6 +263,45 @@ def _stage(spec: FmuSpec, staging: Path) -> tuple[Path, list[Path]]:
     requirements = staging / "requirements.txt"
     requirements.write_text(_requirements(spec))
     return entry, sorted(tops) + [requirements]
+
+
+def _shipped_configs(spec: FmuSpec) -> list:
+    """The configurations an FMU bundling the controller's core runs without a parameter set: its
+    built-in file (``nfbc build --config``), else every base configuration and bundled file."""
+    from fmu_src.controller_fmu import BASE_CONFIGS, CONFIG_DIR, base_config
+
+    builtin = [src for src, dst in spec.files if dst.startswith("fmu_src/configs/builtin/")]
+    if builtin:
+        from fmu_src.core.config_file import load_config
+
+        return [load_config(path) for path in builtin]
+    names = [*BASE_CONFIGS, *sorted(p.name for p in CONFIG_DIR.glob("*.toml"))]
+    return [base_config(name).with_parameters({}) for name in names]   # as the FMU builds it
+
+
+def _write_linalg_table(spec: FmuSpec, path: Path) -> None:
+    """The scipy results (fmu_src/core/discretize.py) that the controllers of the FMU's shipped
+    configurations compute when built: the filters' discretisations and the smoothing levels'
+    noise gains, keyed by their exact inputs, so that loading the FMU imports no scipy for them.
+
+    They are computed here with scipy, as the FMU would compute them; an input that the FMU meets
+    and this table lacks (a parameter set by the host...) is computed by scipy in the FMU."""
+    from fmu_src.core import discretize, noise
+    from fmu_src.core.stack import Controller
+
+    noise.noise_gain.cache_clear()     # so that every gain is computed (and recorded) here
+    with discretize.recording() as entries:
+        for cfg in _shipped_configs(spec):
+            ctrl = Controller(cfg)
+            # what the controller discretises on first use (stack.Controller's lazy parts)
+            ctrl.levels
+            ctrl.reference.Phi
+            for svf in (getattr(ctrl, "svf_y", None), getattr(ctrl, "svf_u", None)):
+                if svf is not None:
+                    svf.Phi
+            if ctrl.backstepping.gains.derivative == "command_filter":
+                ctrl.backstepping._command_filter
+    discretize.write_table(entries, path)
 
 
 def _install_binary(fmu: Path, model: str, staging: Path) -> None:

@@ -9,11 +9,12 @@ output ``u`` (time constant ``tau_u``; the observer and the identifier see the f
 
 ``beta_hat u = form_num . x_hat - sigma_hat - alpha_hat(x_hat)``. :func:`noise_gain` closes the
 loop on the observer's own model of the plant (a chain of ``m`` integrators driven by
-``beta_hat u``, ``alpha_hat`` left out), and returns, for white noise of unit std on the measurement (the observer's own RK4 sub-steps,
-``y`` interpolated, ``u`` held and filtered), the H2 norm ``S`` (discrete Lyapunov equation) of
+``beta_hat u``, ``alpha_hat`` left out), and returns, for white noise of unit std on the
+measurement (the observer's own RK4 sub-steps, ``y`` interpolated, ``u`` held and filtered), the
+H2 norm ``S`` (a discrete Lyapunov equation, solved by scipy: discretize.py) of
 ``beta_hat (u_k - u_(k-1))`` (infinite when that loop is not stable: the level is unusable):
-white noise of std ``s`` on ``y`` then gives an RMS change of ``u``
-of about ``s S / beta_hat`` per sample. The controller measures ``s`` while commissioning
+white noise of std ``s`` on ``y`` then gives an RMS change of ``u`` of about ``s S / beta_hat``
+per sample. The controller measures ``s`` while commissioning
 (excitation.AdaptiveExcitation.noise_std) and, at the start of tracking, takes the first level
 whose predicted RMS du is within the configuration's ``du_noise``.
 """
@@ -24,6 +25,7 @@ import math
 
 import numpy as np
 
+from .discretize import solve_discrete_lyapunov
 from .errors import ConfigError, ControllerError
 from .observer import Observer
 
@@ -87,7 +89,6 @@ def noise_gain(m: int, eta: float, L: tuple, substeps: int, T: float, form_x: tu
     G, D = step(np.zeros(n_s), 1.0)
     if not np.all(np.isfinite(Fm)) or np.max(np.abs(np.linalg.eigvals(Fm))) >= 1.0 - 1e-9:
         return math.inf
-    from scipy.linalg import solve_discrete_lyapunov   # once per controller built: not at import
     P = solve_discrete_lyapunov(Fm, np.outer(G, G))
     h2 = float(H @ P @ H) + D * D
     return math.sqrt(h2) if math.isfinite(h2) and h2 >= 0 else math.inf
