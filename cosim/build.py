@@ -41,6 +41,7 @@ import shutil
 import sys
 import tempfile
 import tomllib
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -158,6 +159,8 @@ import ctypes as _ctypes
 import importlib
 import os
 import sys
+from importlib.machinery import (EXTENSION_SUFFIXES, SOURCE_SUFFIXES, ExtensionFileLoader,
+                                 FileFinder, SourceFileLoader)
 
 _ctypes.pythonapi.Py_IncRef.argtypes = [_ctypes.py_object]
 _ctypes.pythonapi.Py_IncRef(globals())
@@ -165,6 +168,25 @@ _ctypes.pythonapi.Py_IncRef(globals())
 _PACKAGES = {packages!r}
 _PREFIX = {prefix!r}
 _HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+class _Loader(SourceFileLoader):
+    """This FMU's modules: from the bytecode shipped beside each source (``__pycache__/``,
+    compiled at build from these very sources, checked against their hash when imported), from
+    the source when that bytecode is missing, of another Python, stale or unreadable."""
+
+    def get_code(self, fullname):
+        try:
+            return super().get_code(fullname)
+        except Exception:  # noqa: BLE001 - corrupt bytecode (bad marshal data...): the source
+            return self.source_to_code(self.get_data(self.path), self.path)
+
+
+def _finder(path):
+    """The import system's path hook for this FMU's directories (others: not ours)."""
+    if path != _HERE and not path.startswith(_HERE + os.sep):
+        raise ImportError("not in this FMU's resources")
+    return FileFinder(path, (ExtensionFileLoader, EXTENSION_SUFFIXES), (_Loader, SOURCE_SUFFIXES))
 
 
 def _import_own(target):
@@ -175,9 +197,14 @@ def _import_own(target):
     for name in saved:
         del sys.modules[name]
     sys.path.insert(0, _HERE)
+    # this FMU's directories are served by _Loader (the finders stay cached for them, so that an
+    # import done later inside a function is served alike); the hook is only in place meanwhile
+    sys.path_hooks.insert(0, _finder)
+    sys.path_importer_cache[_HERE] = _finder(_HERE)
     try:
         module = importlib.import_module(target)
     finally:
+        sys.path_hooks.remove(_finder)
         sys.path.remove(_HERE)
         own = {{name: sys.modules.pop(name) for name in [n for n in sys.modules if ours(n)]}}
         sys.modules.update(saved)
@@ -320,6 +347,35 @@ def _install_binary(fmu: Path, model: str, staging: Path) -> None:
               "hosts only (docs/fmu-hosting.md)")
 
 
+def _add_bytecode(fmu: Path, spec: FmuSpec) -> None:
+    """Add to ``fmu`` the bytecode of every Python module of its resources (but the entry module),
+    compiled by this interpreter from the very bytes packaged, as checked-hash pycs in
+    ``__pycache__/`` beside each: the FMU's interpreter (this one: resources/python.cfg) then
+    imports them instead of compiling the sources at every load, after checking each against its
+    source's hash; another Python (another cache tag), a source edited after extraction or an
+    unreadable pyc falls back to the source (the entry module's loader)."""
+    import importlib.util
+    import py_compile
+
+    from .fmi_binary import _rewrite_zip
+
+    entry = f"resources/{spec.module}.py"
+    added = {}
+    with zipfile.ZipFile(fmu) as z, tempfile.TemporaryDirectory(prefix="nfbc_pyc_") as tmp:
+        for name in z.namelist():
+            if not (name.startswith("resources/") and name.endswith(".py")) or name == entry:
+                continue
+            rel = name[len("resources/"):]
+            src = Path(tmp) / rel
+            src.parent.mkdir(parents=True, exist_ok=True)
+            src.write_bytes(z.read(name))
+            pyc = Path(importlib.util.cache_from_source(str(src)))
+            py_compile.compile(str(src), cfile=str(pyc), dfile=rel, doraise=True,
+                               invalidation_mode=py_compile.PycInvalidationMode.CHECKED_HASH)
+            added["resources/" + pyc.relative_to(tmp).as_posix()] = pyc.read_bytes()
+    _rewrite_zip(fmu, added)
+
+
 @functools.lru_cache(maxsize=1)
 def _build_interpreter():
     from .fmi_binary import probe
@@ -351,6 +407,7 @@ def build_fmu(name: str, out_dir: str | Path = "dist", spec: FmuSpec | None = No
                                        project_files=project_files,
                                        canGetAndSetFMUstate=True, canSerializeFMUstate=True)
             _install_binary(Path(fmu), spec.model, staging)
+            _add_bytecode(Path(fmu), spec)
         finally:
             # The builder imports the entry module from the staging directory and leaves it in
             # sys.modules and sys.path; a later load of the built FMU in this process must import

@@ -81,3 +81,90 @@ def test_the_controller_fmu_loads_and_tracks_without_scipy_and_as_scipy_would(lo
     b = (tmp_path / "without" / "result.csv").read_bytes()
     assert len(a.splitlines()) == 1021          # header, -10 s to 0.2 s
     assert a == b
+
+
+# ---- bytecode ---------------------------------------------------------------------------------
+# Instantiates the controller FMU unpacked in a directory, in a new process: whether the module
+# fmu_src/core/errors.py of the FMU ran the bytecode planted for it (a marker it sets) or its
+# source, and whether the FMU then initialises.
+_INSTANTIATE = """
+import json, sys
+from fmpy import read_model_description
+from fmpy.fmi2 import FMU2Slave
+md = read_model_description(sys.argv[1])
+s = FMU2Slave(guid=md.guid, unzipDirectory=sys.argv[1],
+              modelIdentifier=md.coSimulation.modelIdentifier, instanceName="c")
+s.instantiate()
+s.setupExperiment(startTime=-10.0); s.enterInitializationMode(); s.exitInitializationMode()
+s.doStep(-10.0, 0.01)
+errors = sys.modules["_nfbc_controller_fmu__fmu_src.core.errors"]
+print(json.dumps({"marker": getattr(errors, "_FROM_BYTECODE", False),
+                  "file": errors.__file__}))
+"""
+ERRORS = "fmu_src/core/errors.py"
+
+
+def _pyc_path(root: Path, rel: str) -> Path:
+    import importlib.util
+
+    return Path(importlib.util.cache_from_source(str(root / rel)))
+
+
+def _instantiate(unpacked: Path) -> dict:
+    proc = subprocess.run([sys.executable, "-c", _INSTANTIATE, str(unpacked)],
+                          capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def test_every_packaged_module_ships_checked_bytecode_of_its_own_source(loop_root):
+    import importlib.util
+
+    for name in ("NeuroFuzzyController", "FlexibleJointPlant"):
+        with zipfile.ZipFile(loop_root / "dist" / f"{name}.fmu") as z:
+            names = set(z.namelist())
+            entry = "resources/" + z.read("resources/slavemodule.txt").decode().strip() + ".py"
+            sources = [n for n in names if n.startswith("resources/") and n.endswith(".py")]
+            assert len(sources) > 10
+            for src in sources:
+                pyc = _pyc_path(Path("/"), src).as_posix()[1:]
+                if src == entry:        # imported by the binary: compiled at load (3 kB)
+                    assert pyc not in names
+                    continue
+                data = z.read(pyc)
+                assert data[:4] == importlib.util.MAGIC_NUMBER, pyc
+                assert int.from_bytes(data[4:8], "little") == 0b11, pyc      # checked hash
+                assert data[8:16] == importlib.util.source_hash(z.read(src)), pyc
+
+
+def test_the_fmu_runs_its_bytecode_and_falls_back_to_its_source(loop_root, tmp_path):
+    import importlib.util
+    import marshal
+
+    unpacked = tmp_path / "fmu"
+    with zipfile.ZipFile(loop_root / "dist" / "NeuroFuzzyController.fmu") as z:
+        z.extractall(unpacked)
+    resources = unpacked / "resources"
+    source = (resources / ERRORS).read_bytes()
+    pyc = _pyc_path(resources, ERRORS)
+    # bytecode of a marked variant, under the header (hash) of the shipped source: run if found
+    code = compile(source + b"\n_FROM_BYTECODE = True\n", ERRORS, "exec", dont_inherit=True)
+    header = importlib.util.MAGIC_NUMBER + (0b11).to_bytes(4, "little")
+    planted = header + importlib.util.source_hash(source) + marshal.dumps(code)
+    pyc.write_bytes(planted)
+    res = _instantiate(unpacked)
+    assert res["marker"] is True and res["file"] == str(resources / ERRORS)
+    # unreadable bytecode (valid header, corrupt body): the source
+    pyc.write_bytes(header + importlib.util.source_hash(source) + b"\xff" * 64)
+    assert _instantiate(unpacked)["marker"] is False
+    # the source edited after unpacking: its hash no longer matches, the source runs
+    pyc.write_bytes(planted)
+    (resources / ERRORS).write_bytes(source + b"\n# edited\n")
+    assert _instantiate(unpacked)["marker"] is False
+    # bytecode of another Python (another magic number): the source
+    (resources / ERRORS).write_bytes(source)
+    pyc.write_bytes(b"\x00\x00\r\n" + planted[4:])
+    assert _instantiate(unpacked)["marker"] is False
+    # missing: the source
+    pyc.unlink(missing_ok=True)
+    assert _instantiate(unpacked)["marker"] is False
