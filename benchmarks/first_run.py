@@ -12,11 +12,16 @@ cold (each run a new ``python -m cosim.cli run`` process, as a user types it):
    11,000 steps (recording y and u; and recording as many values of each type as paper-100s), the
    ratio taken within each repetition;
 4. the figures alone: (1) - (2);
+5. the FMU load: a new process (FMPy imported first, not counted) unpacks, instantiates, sets up,
+   initialises and steps once both FMUs of paper-100s, as the run does before its loop; and
+   whether it imported scipy (the FMUs ship their scipy results, cosim/build.py);
+6. the run's own imports: a new process importing what ``nfbc run`` imports before the FMUs load
+   (``cosim.cli``, the scenario schema and binding, the engine, the recorder; FMPy and numpy);
 
 warm (in this process, after a first run that unpacked the FMUs and imported their code):
 
-5. the co-simulation wall of paper-100s and of the y/u floor, and their ratio;
-6. ``cosim.engine.figures.make_figures`` on the run directory.
+7. the co-simulation wall of paper-100s and of the y/u floor, and their ratio;
+8. ``cosim.engine.figures.make_figures`` on the run directory.
 
 Writes ``benchmarks/first_run.json`` and prints each figure beside the one measured by this script
 on the commit before the engine's rework (``benchmarks/first_run_before.json``), when present.
@@ -71,6 +76,52 @@ def _nfbc_run(scenario: Path, out: Path, figures: bool) -> dict:
             "figures": sorted(p.name for p in out.glob("*.png"))}
 
 
+# a new process: FMPy imported, then both FMUs unpacked, instantiated, initialised, stepped once
+_FMU_LOAD = """
+import json, sys, time
+import fmpy
+from fmpy.fmi2 import FMU2Slave
+t0, c0 = time.perf_counter(), time.process_time()
+slaves = []
+for path in sys.argv[1:]:
+    unpacked = fmpy.extract(path)
+    md = fmpy.read_model_description(unpacked, validate=False)
+    s = FMU2Slave(guid=md.guid, unzipDirectory=unpacked,
+                  modelIdentifier=md.coSimulation.modelIdentifier, instanceName=md.modelName)
+    s.instantiate()
+    slaves.append(s)
+t1 = time.perf_counter()
+for s in slaves:
+    s.setupExperiment(startTime=-10.0)
+    s.enterInitializationMode()
+    s.exitInitializationMode()
+for s in slaves:
+    s.doStep(-10.0, 0.01)
+t2, c2 = time.perf_counter(), time.process_time()
+print(json.dumps({"wall_s": t2 - t0, "instantiate_s": t1 - t0, "cpu_s": c2 - c0,
+                  "scipy": "scipy" in sys.modules}))
+"""
+
+# a new process: what `nfbc run` imports before the FMUs load
+_IMPORTS = """
+import json, time
+t0, c0 = time.perf_counter(), time.process_time()
+import cosim.cli, cosim.engine.run, cosim.engine.fmpy_engine, cosim.engine.recorder
+import cosim.engine.metrics, cosim.scenarios.binding, cosim.scenarios.schema, fmpy
+t1, c1 = time.perf_counter(), time.process_time()
+print(json.dumps({"wall_s": t1 - t0, "cpu_s": c1 - c0}))
+"""
+
+
+def _child(code: str, *args: str) -> dict:
+    """Run ``code`` in a new interpreter; its JSON line."""
+    proc = subprocess.run([sys.executable, "-c", code, *args], cwd=ROOT, capture_output=True,
+                          text=True)
+    if proc.returncode != 0:
+        raise SystemExit(f"child process failed ({proc.returncode}): {proc.stderr.strip()}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
 def _in_process(scenario: str, root: Path, out: Path) -> float:
     """Engine wall of one run in this process (``summary.json`` ``wall_time_s``)."""
     from cosim.engine.run import run
@@ -115,9 +166,21 @@ def measure(repeat: int) -> dict:
         runs: dict[str, list[dict]] = {k: [] for k in cases}
         for key, (scen, figs) in cases.items():      # unmeasured: warms the OS file cache
             _nfbc_run(scen, tmp / f"warmup-{key}", figs)
+        fmus = [str(root / "dist" / "NeuroFuzzyController.fmu"),
+                str(root / "dist" / "FlexibleJointPlant.fmu")]
+        loads, imports = [], []
         for i in range(repeat):
             for key, (scen, figs) in cases.items():
                 runs[key].append(_nfbc_run(scen, tmp / f"{key}-{i}", figs))
+            loads.append(_child(_FMU_LOAD, *fmus))
+            imports.append(_child(_IMPORTS))
+        res["cold_fmu_load_s"] = _stats([r["wall_s"] for r in loads])
+        res["cold_fmu_load_cpu_s"] = _stats([r["cpu_s"] for r in loads])
+        res["cold_fmu_instantiate_s"] = _stats([r["instantiate_s"] for r in loads])
+        res["fmu_load_imports_scipy"] = any(r["scipy"] for r in loads)
+        res["cold_imports_s"] = _stats([r["wall_s"] for r in imports])
+        res["cold_imports_cpu_s"] = _stats([r["cpu_s"] for r in imports])
+        res["bytecode_written"] = not sys.flags.dont_write_bytecode
         res["figures_drawn"] = runs["figures"][0]["figures"]
         res["cold_run_figures_s"] = _stats([r["wall_s"] for r in runs["figures"]])
         res["cold_run_no_figures_s"] = _stats([r["wall_s"] for r in runs["no_figures"]])
@@ -169,6 +232,11 @@ ROWS = [
     ("ratio_cold_cosim_to_passthrough", "ratio co-simulation / y-u floor, new processes", ""),
     ("ratio_cold_cosim_to_passthrough_same_traffic", "ratio co-simulation / same-traffic floor",
      ""),
+    ("cold_fmu_load_s", "FMU load, both: unpack, instantiate, initialise, 1 step", "s"),
+    ("cold_fmu_instantiate_s", "  of which unpacking and instantiating", "s"),
+    ("cold_fmu_load_cpu_s", "  CPU (user + sys) of the FMU load", "s"),
+    ("cold_imports_s", "nfbc run's imports before the FMUs (cosim, FMPy, numpy)", "s"),
+    ("cold_imports_cpu_s", "  CPU (user + sys) of those imports", "s"),
     ("warm_cosim_s", "warm in-process co-simulation wall", "s"),
     ("warm_floor_cosim_s", "warm in-process y/u floor", "s"),
     ("ratio_warm_cosim_to_passthrough", "ratio warm co-simulation / warm floor", ""),
@@ -186,7 +254,9 @@ def report(res: dict, before: dict | None) -> None:
         head += f" {'before':>10s}"
     print(head + f" {'target':>8s}")
     for key, label, unit in ROWS:
-        s = res[key]
+        s = res.get(key)
+        if s is None:                  # a figure this script did not measure then
+            continue
         line = f"{label:60s} {s['median']:8.3f}{unit:1s} ({s['min']:.2f}-{s['max']:.2f})"
         if before:
             b = before.get(key)
@@ -195,6 +265,12 @@ def report(res: dict, before: dict | None) -> None:
         line += f" {'<= ' + format(tgt, 'g'):>8s}" if tgt is not None else ""
         print(line)
     print("figures drawn: " + ", ".join(res["figures_drawn"]))
+    if "fmu_load_imports_scipy" in res:
+        print(f"the FMU load imported scipy: {'yes' if res['fmu_load_imports_scipy'] else 'no'}; "
+              "the project's own modules' bytecode "
+              + ("is cached as usual" if res["bytecode_written"] else
+                 "is not written (PYTHONDONTWRITEBYTECODE or -B: they are compiled in every "
+                 "process, as a cached install would not)"))
     if before:
         print(f"before: measured by this script on {before.get('commit', '?')} (load average "
               f"{before['machine']['load_avg_1min_start']:.2f})")
