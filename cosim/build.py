@@ -19,7 +19,14 @@ Each FMU is staged in a temporary directory and contains, under ``resources/``:
   compiler the build prints a note and the FMU runs its Python (numpy) code, compiling the helper
   on first use into the user's cache if a compiler is there at run time;
 * ``requirements.txt`` with the third-party packages it imports (bounds from pyproject.toml), for
-  ``pythonfmu deploy``.
+  ``pythonfmu deploy``;
+* the bytecode of every module but the entry module (:func:`_add_bytecode`: checked-hash pycs in
+  ``__pycache__/``, compiled from the very bytes packaged), so that a load does not compile the
+  sources; the entry module's loader falls back to a module's source when its pyc is missing, of
+  another Python, stale or unreadable;
+* in an FMU bundling the controller's core, ``fmu_src/core/_linalg_table.npz``: the scipy results
+  its shipped configurations need when a controller is built (:func:`_write_linalg_table`,
+  ``fmu_src/core/discretize.py``), so that a load imports no scipy for them.
 
 When both FMUs are built, the closed loop is also packaged for other tools
 (:mod:`cosim.packaging`): ``ClosedLoop.ssp`` (SSP 1.0, runs in libcosim) and ``ClosedLoop.fmu``
