@@ -207,6 +207,41 @@ class _StopBetweenSteps:
         self._previous.clear()
 
 
+BAR_DELAY = 2.0   # [s] a run's progress bar is shown once the run has taken that long
+
+
+class _LateBar:
+    """tqdm's progress bar of a run, made once the run has taken :data:`BAR_DELAY` seconds, so
+    that a shorter run neither shows nor imports it (tqdm's import alone takes tens of ms).
+    tqdm is optional: without it, no bar."""
+
+    def __init__(self, total: int, desc: str):
+        import time
+
+        self._clock = time.monotonic
+        self.total, self.desc = total, desc
+        self.shown_after = self._clock() + BAR_DELAY
+        self.bar = None
+
+    def update_to(self, k: int) -> None:
+        if self.bar is None:
+            if self.shown_after is None or self._clock() < self.shown_after:
+                return
+            try:
+                from tqdm import tqdm
+            except ImportError:
+                self.shown_after = None          # never: no tqdm
+                return
+            self.bar = tqdm(total=self.total, initial=k, desc=self.desc, unit="step",
+                            mininterval=0.5, miniters=50, leave=False, file=sys.stderr,
+                            dynamic_ncols=True)
+        self.bar.update(k - self.bar.n)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from .scenarios.binding import bind
     from .scenarios.schema import load_scenario, parse_set, with_overrides
@@ -226,21 +261,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out {out} exists and is not a directory")
-    bar = None
-    if not args.quiet:
-        try:
-            from tqdm import tqdm
-        except ImportError:  # tqdm is optional: no progress bar without it
-            tqdm = None
-        if tqdm is not None:  # shown once a run has taken more than two seconds
-            bar = tqdm(total=sc.n_steps, desc=sc.name, unit="step", delay=2.0, mininterval=0.5,
-                       miniters=50, leave=False, file=sys.stderr, dynamic_ncols=True)
+    bar = None if args.quiet else _LateBar(sc.n_steps, sc.name)
     stop = _StopBetweenSteps()
 
     def progress(k: int, n: int) -> None:
         stop.check()
         if bar is not None:
-            bar.update(k - bar.n)
+            bar.update_to(k)
 
     try:
         with stop:

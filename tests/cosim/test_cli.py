@@ -83,6 +83,29 @@ def test_run_ok_writes_results_and_reports(loop_file, tmp_path):
     assert header == '"time","y","u","u_in","y_meas","t_last"'
 
 
+def test_a_short_run_neither_shows_nor_imports_the_progress_bar(loop_file, tmp_path):
+    code = ("import sys; from cosim.cli import main; "
+            f"rc = main(['run', {str(loop_file)!r}, '--out', {str(tmp_path / 'r')!r}, "
+            "'--no-figures', '--stop-time', '0.5']); "
+            "print('tqdm imported:', 'tqdm' in sys.modules); sys.exit(rc)")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "ok, 50 rows" in proc.stdout and "tqdm imported: False" in proc.stdout
+    assert "step" not in proc.stderr
+
+
+def test_a_run_longer_than_the_delay_shows_the_progress_bar(loop_file, tmp_path, monkeypatch,
+                                                            capsys):
+    import cosim.cli
+
+    monkeypatch.setattr(cosim.cli, "BAR_DELAY", 0.0)
+    assert main(["run", str(loop_file), "--out", str(tmp_path / "b"), "--no-figures",
+                 "--stop-time", "0.5"]) == 0
+    err = capsys.readouterr().err
+    assert "step" in err and "/50" in err          # tqdm's bar: "... k/50 [..., step/s]"
+
+
 def test_quiet_run_prints_nothing(loop_file, tmp_path):
     proc = nfbc("run", loop_file, "--out", tmp_path / "q", "--quiet", "--no-figures",
                 "--algorithm", "jacobi")
