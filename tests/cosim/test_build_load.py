@@ -26,8 +26,11 @@ from cosim.scenarios.binding import bind
 from cosim.scenarios.schema import load_scenario, with_overrides
 sc = with_overrides(load_scenario("paper-100s", root=sys.argv[1]), stop_time=0.2)
 outcome, _ = run(bind(sc), sys.argv[2])
+noise = sys.modules["_nfbc_controller_fmu__fmu_src.core.noise"]   # the FMU's own copy
 print(json.dumps({"status": outcome.status, "message": outcome.message,
-                  "scipy": sorted(m for m in sys.modules if m.partition(".")[0] == "scipy")}))
+                  "scipy": sorted(m for m in sys.modules if m.partition(".")[0] == "scipy"),
+                  "noise_gains": noise.noise_gain.cache_info().misses,
+                  "levels": len(noise.LEVELS)}))
 """
 
 
@@ -65,6 +68,8 @@ def test_the_controller_fmu_loads_and_tracks_without_scipy_and_as_scipy_would(lo
                                                                              tmp_path):
     with_table = _run_in_new_process(loop_root, tmp_path / "with")
     assert with_table["scipy"] == []
+    # the smoothing levels' noise gains (their Lyapunov equations) were computed, from the table
+    assert with_table["noise_gains"] == with_table["levels"]
     # the same FMU without its table: scipy computes every result in the FMU, as before
     fmu = loop_root / "dist" / "NeuroFuzzyController.fmu"
     bare = tmp_path / "bare"
