@@ -57,10 +57,10 @@ from packaging.utils import canonicalize_name
 
 REPO = Path(__file__).resolve().parents[1]
 # what the plant FMUs bundle of fmu_src/: the FMI layer, the C loader and the shared RK4 step
-# the table of scipy results of an FMU bundling the controller's core (fmu_src/core/discretize.py)
-LINALG_TABLE = "fmu_src/core/_linalg_table.npz"
 PLANT_FMU_SUPPORT = ("fmu_src/fmi", "fmu_src/native.py", "fmu_src/core/__init__.py",
                      "fmu_src/core/rk4.py", "fmu_src/core/rk4.h")
+# the table of scipy results of an FMU bundling the controller's core (fmu_src/core/discretize.py)
+LINALG_TABLE = "fmu_src/core/_linalg_table.npz"
 
 __all__ = ["FMU_SPECS", "FmuSpec", "build_fmus", "build_fmu", "build_config_controller",
            "config_controller_spec"]
@@ -286,8 +286,7 @@ def _stage(spec: FmuSpec, staging: Path) -> tuple[Path, list[Path]]:
     for src, dst in spec.files:
         (staging / dst).parent.mkdir(parents=True, exist_ok=True)
         shutil.copy2(src, staging / dst)
-    if (staging / LINALG_TABLE).parent.is_dir() and (staging / LINALG_TABLE).with_name(
-            "discretize.py").is_file():
+    if (staging / "fmu_src" / "core" / "discretize.py").is_file():   # the controller's core
         _write_linalg_table(spec, staging / LINALG_TABLE)
     class_expr = (f"_MODULE.{spec.model}" if spec.base is None else
                   f"type({spec.model!r}, (_MODULE.{spec.base},), {{'__module__': __name__}})")
