@@ -208,6 +208,19 @@ class _StopBetweenSteps:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    if args.no_figures:
+        return _run(args)
+    from .engine.figure_process import FigureProcess
+
+    try:  # imports matplotlib on the other core while the run steps; make_figures hands it the run
+        figures = FigureProcess()
+    except OSError:
+        return _run(args)
+    with figures:
+        return _run(args)
+
+
+def _run(args: argparse.Namespace) -> int:
     from .scenarios.binding import bind
     from .scenarios.schema import load_scenario, parse_set, with_overrides
 

@@ -42,7 +42,8 @@ from fmu_src.core.rk4 import rk4_step
 
 from . import _native
 
-__all__ = ["FlexibleJointParams", "derivatives", "step", "step_python", "true_functions"]
+__all__ = ["FlexibleJointParams", "derivatives", "step", "step_python", "true_functions",
+           "normal_form_batch"]
 
 
 @dataclass(frozen=True)
@@ -249,3 +250,36 @@ def _normal_form(x: np.ndarray, p: FlexibleJointParams) -> tuple[float, float]:
     alpha = hessF2_11 * x2 * xd[0] + gradF2 @ (jac @ xd)
     beta = float(gradF2 @ (jac @ bu))
     return float(alpha), beta
+
+
+def normal_form_batch(x, p: FlexibleJointParams) -> tuple[np.ndarray, np.ndarray]:
+    """``alpha`` and ``beta`` of :func:`true_functions` for a batch of states (columns of ``x``).
+
+    The arithmetic of :func:`_normal_form` on arrays, its matrix products written out (the same
+    values to rounding; a figure of a 11,000-sample run needs them at every sample).
+
+    Parameters
+    ----------
+    x : array_like, shape (4, N)  [rad, rad/s, rad, rad/s]
+    p : FlexibleJointParams
+
+    Returns
+    -------
+    alpha, beta : ndarray, shape (N,)
+    """
+    x = np.asarray(x, dtype=float)
+    if x.ndim != 2 or x.shape[0] != 4:
+        raise ValueError(f"x: expected shape (4, N), got {x.shape}")
+    k, d, r, M, J = p.k, p.d, p.r, p.M, p.J_eq
+    G = (p.m_l * p.a + p.m_p * p.b) * p.g
+    c = p.c_l + d
+    x1, x2 = x[0], x[1]
+    xd = derivatives(x, 0.0, p, sin=np.sin)        # drift part (u = 0), shape (4, N)
+    g1 = (-k - G * np.cos(x1)) / M                 # gradF2 = (g1, g2, g3, g4)
+    g2, g3, g4 = -c / M, (k / r) / M, (d / r) / M
+    j4 = np.array([k / r, d / r, -k / r**2, -(p.c_m + d / r**2)]) / J   # last row of Jac(xd)
+    jac_xd = (xd[1], g1 * xd[0] + g2 * xd[1] + g3 * xd[2] + g4 * xd[3], xd[3], j4 @ xd)
+    alpha = (G * np.sin(x1) / M) * x2 * xd[0] + (g1 * jac_xd[0] + g2 * jac_xd[1]
+                                                 + g3 * jac_xd[2] + g4 * jac_xd[3])
+    beta = g2 * (g4 / J) + g3 / J + g4 * (j4[3] / J)   # gradF2 . Jac(xd) bu, bu = (0, 0, 0, 1/J)
+    return alpha, np.full(x.shape[1], beta)

@@ -225,15 +225,24 @@ def write_summary(out_dir: Path, summary: dict[str, Any]) -> Path:
     return path
 
 
-def read_result(path: Path) -> np.ndarray:
-    """Read a ``result.csv`` into a structured array with one field per column."""
+def read_result(path: Path, columns=None) -> np.ndarray:
+    """Read a ``result.csv`` into a structured array with one field per column.
+
+    ``columns``: the names to read, when not all (those absent from the file are left out; the
+    others are not parsed, which makes the read faster).
+    """
     path = Path(path)
     if path.is_dir():
         path = path / "result.csv"
     with open(path, encoding="utf-8") as f:
         header = f.readline().rstrip("\n")
     names = [h.strip().strip('"') for h in header.split(",")]
-    data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+    use = None
+    if columns is not None:
+        wanted = set(columns)
+        use = [j for j, n in enumerate(names) if n in wanted]
+        names = [names[j] for j in use]
+    data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2, usecols=use)
     if data.size == 0:
         data = np.zeros((0, len(names)))
     return np.rec.fromarrays([data[:, j] for j in range(len(names))],
