@@ -349,11 +349,11 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 def _figures(out: Path, quiet: bool) -> None:
     try:
         from cosim.engine.figures import make_figures
+
+        make_figures(out)  # (no matplotlib: an ImportError naming it, from the figure process)
     except ImportError as exc:
         if not quiet and getattr(exc, "name", None) != "cosim.engine.figures":
             print(f"nfbc: figures skipped: {' '.join(str(exc).split())}", file=sys.stderr)
-        return
-    make_figures(out)
 
 
 def _fmt(x: object, unit: str = "") -> str:

@@ -213,14 +213,24 @@ def make_figures(run_dir, config=None, *, decimate: bool = True, processes: int 
     d = _load(run_dir)
     jobs = [job for job in _jobs(_config(run_dir, config)) if job[2](None, d)]
     names = [name for name, _, _ in jobs]
-    if processes > 1 and hasattr(os, "fork") and len(jobs) > 1:
-        written = _forked(jobs, d, run_dir, decimate)
-    else:
-        canvas = _Canvas(run_dir, decimate)
-        for _, _, draw in jobs:
-            draw(canvas, d)
-        written = canvas.written
+    with _style():
+        if processes > 1 and hasattr(os, "fork") and len(jobs) > 1:
+            written = _forked(jobs, d, run_dir, decimate)
+        else:
+            canvas = _Canvas(run_dir, decimate)
+            for _, _, draw in jobs:
+                draw(canvas, d)
+            written = canvas.written
     return sorted(written, key=lambda p: names.index(p.name))
+
+
+def _style():
+    """The settings the figures are drawn with: titles at the top of their axes, where
+    matplotlib's default (``axes.titley`` None) would put them too, as no axes has tick labels
+    on top, after measuring every axes' tick labels at each drawing (5-7 % of a figure's time)."""
+    from matplotlib import rc_context
+
+    return rc_context({"axes.titley": 1.0})
 
 
 def _config(run_dir: Path, config):
@@ -313,7 +323,8 @@ def prepare(config=None):
     cfg = config or default_config()
     if not any(c == cfg for c, _ in _PREPARED):
         sink: dict[str, bytes] = {}
-        _membership(_Canvas(sink), cfg)
+        with _style():
+            _membership(_Canvas(sink), cfg)
         _PREPARED.append((cfg, sink[_MEMBERSHIP]))
     yield "membership"
 
