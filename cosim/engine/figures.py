@@ -16,8 +16,15 @@ Speed (a first ``nfbc run`` draws these): matplotlib's object API on the Agg can
 backend machinery are never imported); every line of more samples than the axes have pixel columns
 is drawn through :func:`envelope`, the samples of each column's minimum and maximum (the same
 pixels: every column spans what the full line spans there); a step line through its change points;
-fixed margins instead of ``bbox_inches="tight"`` (which draws every figure twice); the plant's true
-functions evaluated once per payload value's parameter set, not rebuilt per row.
+fixed margins instead of ``bbox_inches="tight"`` (which draws every figure twice); titles placed
+without measuring the tick labels; the plant's true functions evaluated on arrays, once per
+payload value; only the drawn columns of ``result.csv`` parsed; PNGs at zlib level 1. A new
+``nfbc run`` does not wait for matplotlib's import: :mod:`cosim.engine.figure_process` draws the
+figures in a process started with the run (``make_figures`` hands the run directory to it), in
+two processes once the run has ended (``processes=2``).
+
+Each figure is written to a temporary file then renamed: an interrupted drawing leaves no
+truncated PNG.
 """
 from __future__ import annotations
 
@@ -32,8 +39,8 @@ import numpy as np
 __all__ = ["make_figures", "prepare", "envelope"]
 
 _DPI = 110
-# zlib level of the PNGs: 1 instead of Pillow's 6 (the same pixels; files about 1.5 times larger,
-# encoded in a fifth of the time)
+# zlib level of the PNGs: 1 instead of Pillow's 6 (the same pixels; fig7 of paper-100s: 107 kB
+# instead of 93 kB, encoded in 24 ms instead of 40 ms)
 _PNG_COMPRESSION = 1
 
 
