@@ -9,8 +9,9 @@ the processes it waited for):
    same FMUs, ``PYTHONPATH`` on that tree); the figures' share is (with - without), pairwise;
 2. new process: ``make_figures`` alone on a finished run (``python -c``: matplotlib's import and
    the first drawing included), in both trees;
-3. warm, in this process: ``make_figures`` on the run directory, this tree (``processes`` 1 and
-   2) and the base tree's module;
+3. warm, in this process: ``make_figures`` on the run directory, this tree and the base tree's
+   module; then this tree once prepared (what the figure process has done while the run
+   stepped) with ``processes=2``, with the CPU time of each of the two processes;
 4. pixels: this tree's figures against the base tree's (same run), and this tree's decimated
    figures against the same drawn from every sample (``decimate=False``): pixels changed, and
    line pixels (at least 64 levels from both backgrounds, white and the 0.92 shading, in some
@@ -169,33 +170,54 @@ def main(argv=None) -> int:
                 for name in ("result.csv", "summary.json"):
                     (d / name).write_bytes((run_dir / name).read_bytes())
                 cold[k].append(_timed([sys.executable, "-c", code, str(d)], tree, envs[k]))
+        prep = [_timed([sys.executable, "-c", "from cosim.engine import figures; "
+                        "[*figures.prepare()]"], ROOT, envs["this"]) for _ in range(args.repeat)]
         print("\n2. make_figures alone, new process (imports included)")
         for k in trees:
             print(f"   {k:4s}                                        "
                   f"{_median([r[0] for r in cold[k]])}   {_median([r[1] for r in cold[k]])}")
+        print(f"   this: what the figure process does during the run (start, imports,\n"
+              f"         prepare)                               {_median([r[0] for r in prep])}"
+              f"   {_median([r[1] for r in prep])}")
 
-        # 3. warm, in this process
+        # 3. warm, in this process: this tree and the base's module; then this tree once
+        # prepared (the figure process's state: membership figure in memory) in two processes
         from cosim.engine import figures as this
 
         base = _load_module(trees["base"] / "cosim" / "engine" / "figures.py", "base_figures")
-        cases = {"this, processes=1": lambda d: this.make_figures(d),
-                 "this, processes=2": lambda d: this.make_figures(d, processes=2),
-                 "base": lambda d: base.make_figures(d)}
-        warm = {k: [] for k in cases}
+
+        def fresh(label: str) -> Path:
+            d = tmp / f"warm-{label}"
+            d.mkdir()
+            for name in ("result.csv", "summary.json"):
+                (d / name).write_bytes((run_dir / name).read_bytes())
+            return d
+
+        cases = {"this": lambda d: this.make_figures(d), "base": lambda d: base.make_figures(d)}
+        warm = {k: [] for k in [*cases, "this, prepared, processes=2"]}
         for i in range(args.repeat + 1):
             for k, draw in cases.items():
-                d = tmp / f"warm-{i}-{k.replace(' ', '')}"
-                d.mkdir()
-                for name in ("result.csv", "summary.json"):
-                    (d / name).write_bytes((run_dir / name).read_bytes())
+                d = fresh(f"{i}-{k}")
                 c0, t0 = _cpu_all(), time.perf_counter()
                 draw(d)
                 if i:
                     warm[k].append((time.perf_counter() - t0, _cpu_all() - c0))
+        for _ in this.prepare():
+            pass
+        split = []                                       # CPU here, in the fork
+        for i in range(args.repeat + 1):
+            d = fresh(f"{i}-split")
+            c0, t0, k0 = _cpu_all(), time.perf_counter(), _cpu_children()
+            this.make_figures(d, processes=2)
+            if i:
+                wall, cpu, child = time.perf_counter() - t0, _cpu_all() - c0, _cpu_children() - k0
+                warm["this, prepared, processes=2"].append((wall, cpu))
+                split.append((cpu - child, child))
         print("\n3. make_figures warm, in process")
-        for k in cases:
-            print(f"   {k:43s} {_median([r[0] for r in warm[k]])}   "
-                  f"{_median([r[1] for r in warm[k]])}")
+        for k, rows in warm.items():
+            print(f"   {k:43s} {_median([r[0] for r in rows])}   {_median([r[1] for r in rows])}")
+        print(f"   prepared, processes=2: CPU in this process (reading result.csv included) "
+              f"{_median([r[0] for r in split])}, in the fork {_median([r[1] for r in split])}")
 
         # 4. pixels
         full = tmp / "full"
