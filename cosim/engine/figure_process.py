@@ -31,7 +31,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-__all__ = ["FigureProcess", "active"]
+__all__ = ["FigureProcess", "ProcessLost", "active"]
 
 _ROOT = Path(__file__).resolve().parents[2]   # the folder holding the cosim package
 _BOOT = ("import sys; sys.path.insert(0, sys.argv[1]); "
@@ -45,6 +45,10 @@ def active() -> "FigureProcess | None":
         if process.returncode is None:
             return process
     return None
+
+
+class ProcessLost(RuntimeError):
+    """The figure process ended before it was given a run to draw."""
 
 
 class FigureProcess:
@@ -77,10 +81,16 @@ class FigureProcess:
     def draw(self, run_dir) -> list[Path]:
         """Draw the figures of ``run_dir`` (a finished run) and return their paths.
 
-        Raises ImportError (``name``: the missing module) when matplotlib is not installed, and
-        RuntimeError, with the process's traceback, when the drawing fails.
+        Raises ImportError (``name``: the missing module) when matplotlib is not installed;
+        :class:`ProcessLost` when the process had ended before it was asked (the caller may
+        draw in-process); RuntimeError, with the process's traceback, when the drawing fails.
         """
         proc = self._proc
+        if proc.poll() is not None:
+            _, err = proc.communicate()
+            lines = err.decode(errors="replace").strip().splitlines()
+            raise ProcessLost(f"the figure process ended early (exit status {proc.returncode})"
+                              + (f": {lines[-1]}" if lines else ""))
         request = json.dumps({"run_dir": str(Path(run_dir).resolve())}) + "\n"
         out, err = proc.communicate(request.encode())   # (an ended process: stderr says why)
         err_text = err.decode(errors="replace")

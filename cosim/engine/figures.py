@@ -209,13 +209,17 @@ def make_figures(run_dir, config=None, *, decimate: bool = True, processes: int 
 
     Within the ``with`` block of a :class:`cosim.engine.figure_process.FigureProcess` (``nfbc
     run`` starts one with the run), a call with the default arguments hands ``run_dir`` to that
-    process, prepared while the run stepped, and returns what it drew.
+    process, prepared while the run stepped, and returns what it drew (drawing them here, with
+    a line on stderr, if that process has ended before).
     """
-    from cosim.engine.figure_process import active
+    from cosim.engine.figure_process import ProcessLost, active
 
     process = active() if config is None and decimate and processes == 1 else None
     if process is not None:
-        return process.draw(run_dir)
+        try:
+            return process.draw(run_dir)
+        except ProcessLost as exc:              # drawn here instead
+            print(f"nfbc: {exc}; drawing the figures in this process", file=sys.stderr)
     run_dir = Path(run_dir)
     d = _load(run_dir)
     jobs = [job for job in _jobs(_config(run_dir, config)) if job[2](None, d)]

@@ -177,3 +177,17 @@ def test_the_figure_process_ends_when_nfbc_is_killed(long_scenario, tmp_path):
         if _state(worker) not in (None, "Z"):
             os.killpg(worker, signal.SIGKILL)
     assert not list(out.glob("*.png"))
+
+
+@posix_only
+def test_figures_are_drawn_here_if_the_process_ended_early(tmp_path, capsys):
+    _write_run(tmp_path)
+    with FigureProcess() as process:
+        os.kill(process._proc.pid, signal.SIGKILL)
+        deadline = time.monotonic() + 10
+        while _state(process._proc.pid) != "Z" and time.monotonic() < deadline:
+            time.sleep(0.01)                      # ended, not yet waited for
+        drawn = make_figures(tmp_path)
+    assert [p.name for p in drawn] == ["fig5_tracking.png", "fig6_membership.png",
+                                       "fig8_controls.png"]
+    assert "figure process ended early" in capsys.readouterr().err
