@@ -26,7 +26,6 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import io
-import json
 import os
 import resource
 import statistics
