@@ -322,13 +322,17 @@ def prepare(config=None):
 
     For a process started beside a co-simulation (:mod:`cosim.engine.figure_process`): each
     ``next()`` does one step, and the caller may stop between two. The steps: import matplotlib;
-    draw the membership figure of ``config`` (default: the shipped default configuration), which
-    needs no run data (a run with this configuration gets these very bytes) and loads the fonts
-    and the PNG encoder. (Drawing the other figures once on synthetic data as well was measured
-    to make their real drawing no faster: 0.67 s of CPU either way on paper-100s.)
+    import the other modules the figures use and draw the membership figure of ``config``
+    (default: the shipped default configuration), which needs no run data (a run with this
+    configuration gets these very bytes) and loads the fonts and the PNG encoder. (Drawing the
+    other figures once on synthetic data as well was measured to make their real drawing no
+    faster: 0.67 s of CPU either way on paper-100s.)
     """
     _figure()
     yield "matplotlib"
+    import cosim.engine.metrics  # noqa: F401  (what make_figures imports: read the data, fig7)
+    import cosim.engine.recorder  # noqa: F401
+    import plant_model.flexible_joint  # noqa: F401
     from fmu_src.core.config_file import default_config
 
     cfg = config or default_config()
