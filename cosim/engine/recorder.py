@@ -242,6 +242,8 @@ def read_result(path: Path, columns=None) -> np.ndarray:
         wanted = set(columns)
         use = [j for j, n in enumerate(names) if n in wanted]
         names = [names[j] for j in use]
+        if not use:
+            raise ValueError(f"{path}: none of the columns {sorted(wanted)} is recorded")
     data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2, usecols=use)
     if data.size == 0:
         data = np.zeros((0, len(names)))

@@ -205,3 +205,16 @@ def test_decimated_figures_stay_within_a_pixel_of_the_full_ones(long_run):
         assert _beyond_one_pixel(ink_full, ink_decimated) == 0, path.name
         along = binary_dilation(ink_full | ink_decimated, np.ones((3, 3), bool))
         assert np.abs(full - decimated)[~along].max(initial=0) < 64, path.name
+
+
+def test_reading_some_columns_gives_their_values_of_a_full_read(tmp_path):
+    from cosim.engine.recorder import read_result
+
+    _write_run(tmp_path)
+    full = read_result(tmp_path)
+    some = read_result(tmp_path, columns=["u", "time", "x_d[3]", "absent"])
+    assert some.dtype.names == ("time", "u", "x_d[3]")          # the file's order
+    for name in some.dtype.names:
+        np.testing.assert_array_equal(some[name], full[name])
+    with pytest.raises(ValueError, match="none of the columns"):
+        read_result(tmp_path, columns=["absent"])
