@@ -243,6 +243,19 @@ class _LateBar:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    if args.no_figures:
+        return _run(args)
+    from .engine.figure_process import FigureProcess
+
+    try:  # imports matplotlib on the other core while the run steps; make_figures hands it the run
+        figures = FigureProcess()
+    except OSError:
+        return _run(args)
+    with figures:
+        return _run(args)
+
+
+def _run(args: argparse.Namespace) -> int:
     from .scenarios.binding import bind
     from .scenarios.schema import load_scenario, parse_set, with_overrides
 
@@ -363,11 +376,11 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 def _figures(out: Path, quiet: bool) -> None:
     try:
         from cosim.engine.figures import make_figures
+
+        make_figures(out)  # (no matplotlib: an ImportError naming it, from the figure process)
     except ImportError as exc:
         if not quiet and getattr(exc, "name", None) != "cosim.engine.figures":
             print(f"nfbc: figures skipped: {' '.join(str(exc).split())}", file=sys.stderr)
-        return
-    make_figures(out)
 
 
 def _fmt(x: object, unit: str = "") -> str:
