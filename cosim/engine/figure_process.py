@@ -19,8 +19,10 @@ interrupted drawing never leaves a truncated PNG.
 
 The protocol on the process's pipes: the parent writes one JSON line ``{"run_dir": ...}`` (or
 closes standard input: nothing to draw); the process answers one JSON line, ``{"figures":
-[paths]}`` or ``{"skipped": reason, "module": name}`` (matplotlib missing), and exits 0; a failure
-exits 1 with its traceback on standard error.
+[paths]}``, ``{"skipped": reason, "module": name}`` (matplotlib missing) or ``{"oserror": text}``
+(a file of the run could not be read or written: raised in the parent as OSError, so ``nfbc``
+reports it on one line as for an in-process drawing), and exits 0; any other failure exits 1 with
+its traceback on standard error.
 """
 from __future__ import annotations
 
@@ -82,6 +84,7 @@ class FigureProcess:
         """Draw the figures of ``run_dir`` (a finished run) and return their paths.
 
         Raises ImportError (``name``: the missing module) when matplotlib is not installed;
+        OSError when a file of the run cannot be read or written (the process's message);
         :class:`ProcessLost` when the process had ended before it was asked (the caller may
         draw in-process); RuntimeError, with the process's traceback, when the drawing fails.
         """
@@ -105,6 +108,8 @@ class FigureProcess:
             sys.stderr.write(err_text)          # its warnings, as an in-process drawing shows
         if "skipped" in answer:
             raise ImportError(answer["skipped"], name=answer.get("module"))
+        if "oserror" in answer:
+            raise OSError(answer["oserror"])
         return [Path(p) for p in answer["figures"]]
 
     def close(self) -> None:

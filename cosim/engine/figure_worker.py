@@ -48,8 +48,12 @@ def main() -> int:
     if missing is not None:
         answer = {"skipped": " ".join(str(missing).split()), "module": missing.name}
     else:
-        paths = figures.make_figures(run_dir, processes=_cores())
-        answer = {"figures": [str(p) for p in paths]}
+        try:
+            paths = figures.make_figures(run_dir, processes=_cores())
+        except OSError as exc:            # a file of the run: the parent raises it as its own
+            answer = {"oserror": " ".join(str(exc).split())}
+        else:
+            answer = {"figures": [str(p) for p in paths]}
     sys.stdout.write(json.dumps(answer) + "\n")
     sys.stdout.flush()
     return 0

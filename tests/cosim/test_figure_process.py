@@ -97,9 +97,17 @@ def test_a_block_left_without_drawing_ends_the_process_and_its_group(tmp_path):
 
 
 def test_a_failed_drawing_says_why(tmp_path):
+    """A file of the run that cannot be read is the OSError an in-process drawing raises (nfbc
+    reports it on one line), not the drawing process's traceback."""
+    from cosim.engine.figures import make_figures
+
+    with pytest.raises(OSError) as here:
+        make_figures(tmp_path, processes=1)       # no result.csv there
     with FigureProcess() as process:
-        with pytest.raises(RuntimeError, match="(?s)figure process failed.*result.csv"):
-            process.draw(tmp_path)                # no result.csv there
+        with pytest.raises(OSError, match="result.csv") as there:
+            process.draw(tmp_path)
+    assert "Traceback" not in str(there.value)
+    assert " ".join(str(here.value).split()) == str(there.value)
 
 
 def test_nfbc_run_draws_through_the_process(standins, write_scenario, tmp_path):
