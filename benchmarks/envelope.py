@@ -8,6 +8,10 @@ prints the figures of the family (success rate, percentiles of RMS e, RMS du, ma
 ratio to the anchor). A research tool: the shipped studies are the measurement of record.
 
     .venv/bin/python benchmarks/envelope.py [--study envelope-payload] [--samples 40] [--jobs 2]
+        [--indices 16,28] [--set lam=0.998 --set svf_lambda=30]
+
+``--set NAME=VALUE`` replaces a field of the default configuration (VALUE read as JSON, else as a
+string), for comparing a candidate with the default on the same draws.
 """
 from __future__ import annotations
 
@@ -98,6 +102,28 @@ def run_sample(args) -> dict:
     return out
 
 
+def configured(settings: list[str]):
+    """The default configuration with ``NAME=VALUE`` replacements (None: the default itself)."""
+    if not settings:
+        return None
+    from dataclasses import fields, replace
+    from fmu_src.core.config_file import default_config
+    cfg = default_config()
+    names = {f.name for f in fields(cfg)}
+    changes = {}
+    for item in settings:
+        name, sep, text = item.partition("=")
+        if not sep or name not in names:
+            raise SystemExit(f"--set {item!r}: expected NAME=VALUE with NAME a configuration "
+                             "field (fmu_src/core/configs.py ControllerConfig)")
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError:
+            value = text
+        changes[name] = tuple(value) if isinstance(value, list) else value
+    return replace(cfg, **changes)
+
+
 def _pct(xs, p):
     xs = [x for x in xs if x is not None and math.isfinite(x)]
     return float(np.percentile(xs, p)) if xs else math.nan
@@ -128,6 +154,10 @@ def main(argv=None) -> int:
     ap.add_argument("--study", default="envelope")
     ap.add_argument("--samples", type=int, default=None)
     ap.add_argument("--first", type=int, default=0)
+    ap.add_argument("--indices", default=None,
+                    help="comma-separated sample indices (instead of --first / --samples)")
+    ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                    help="replace a field of the default configuration (repeatable)")
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--stop-time", type=float, default=40.0)
     ap.add_argument("--json", type=Path, default=None, help="write every sample's figures here")
@@ -135,9 +165,13 @@ def main(argv=None) -> int:
     ap.add_argument("--no-exact", action="store_true", help="skip the exact-model anchor")
     args = ap.parse_args(argv)
     payload = "payload" in args.study
-    samples = draws(args.study, args.samples, args.first)
+    if args.indices:
+        samples = [draws(args.study, 1, int(i))[0] for i in args.indices.split(",")]
+    else:
+        samples = draws(args.study, args.samples, args.first)
+    config = configured(args.set)
     t0 = time.perf_counter()
-    tasks = [(s, args.stop_time, payload, None, not args.no_exact) for s in samples]
+    tasks = [(s, args.stop_time, payload, config, not args.no_exact) for s in samples]
     if args.jobs > 1:
         with ProcessPoolExecutor(args.jobs) as ex:
             results = list(ex.map(run_sample, tasks))
