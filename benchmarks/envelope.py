@@ -8,10 +8,11 @@ prints the figures of the family (success rate, percentiles of RMS e, RMS du, ma
 ratio to the anchor). A research tool: the shipped studies are the measurement of record.
 
     .venv/bin/python benchmarks/envelope.py [--study envelope-payload] [--samples 40] [--jobs 2]
-        [--indices 16,28] [--set lam=0.998 --set svf_lambda=30]
+        [--indices 16,28] [--config my.toml] [--set lam=0.998 --set svf_lambda=30]
 
-``--set NAME=VALUE`` replaces a field of the default configuration (VALUE read as JSON, else as a
-string), for comparing a candidate with the default on the same draws.
+``--config`` runs a configuration file instead of the default (the format of
+``fmu_src/configs/flexible_joint.toml``); ``--set NAME=VALUE`` replaces a field of it (VALUE read as
+JSON, else as a string): a candidate compared with the default on the same draws.
 """
 from __future__ import annotations
 
@@ -102,13 +103,14 @@ def run_sample(args) -> dict:
     return out
 
 
-def configured(settings: list[str]):
-    """The default configuration with ``NAME=VALUE`` replacements (None: the default itself)."""
-    if not settings:
+def configured(settings: list[str], path: Path | None = None):
+    """The default configuration (or the file ``path``) with ``NAME=VALUE`` replacements (None:
+    the default itself)."""
+    if not settings and path is None:
         return None
     from dataclasses import fields, replace
-    from fmu_src.core.config_file import default_config
-    cfg = default_config()
+    from fmu_src.core.config_file import default_config, load_config
+    cfg = default_config() if path is None else load_config(path)
     names = {f.name for f in fields(cfg)}
     changes = {}
     for item in settings:
@@ -156,6 +158,8 @@ def main(argv=None) -> int:
     ap.add_argument("--first", type=int, default=0)
     ap.add_argument("--indices", default=None,
                     help="comma-separated sample indices (instead of --first / --samples)")
+    ap.add_argument("--config", type=Path, default=None,
+                    help="controller configuration file (default: the default configuration)")
     ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                     help="replace a field of the default configuration (repeatable)")
     ap.add_argument("--jobs", type=int, default=1)
@@ -169,7 +173,7 @@ def main(argv=None) -> int:
         samples = [draws(args.study, 1, int(i))[0] for i in args.indices.split(",")]
     else:
         samples = draws(args.study, args.samples, args.first)
-    config = configured(args.set)
+    config = configured(args.set, args.config)
     t0 = time.perf_counter()
     tasks = [(s, args.stop_time, payload, config, not args.no_exact) for s in samples]
     if args.jobs > 1:
