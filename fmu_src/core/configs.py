@@ -78,8 +78,7 @@ class ControllerConfig:
     # identifier (Section 2)
     identify: bool = True
     id_data: str = "filter"              # "filter" | "observer"
-    lam: float = 0.999                   # RLS forgetting factor during commissioning (a memory of
-    #                                      10 s, the whole excitation: docs/design.md row 20)
+    lam: float = 0.995                   # RLS forgetting factor during commissioning
     P0: float = 1.0e4
     p_min: float = 0.01
     p_max: float = 1.0e4
