@@ -11,7 +11,8 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Mapping
 
-from ..scenarios.binding import bind
+from ..engine.algorithms import sample_offsets
+from ..scenarios.binding import Plan, bind
 from ..scenarios.schema import FmuSpec, Scenario
 from .aggregation import classify, flatten_metrics
 from .expansion import RunSpec
@@ -71,6 +72,14 @@ def y_stats(summary: Mapping[str, Any]) -> dict[str, Any] | None:
     return {"max_abs_y": m if math.isfinite(m) else None, "finite": math.isfinite(m)}
 
 
+def summary_columns_only(plan: Plan) -> Plan:
+    """``plan`` recording only the columns its summary is computed from (the ``[metrics]``
+    columns y, y_d, u); the same values in them (reading an FMU's output changes nothing)."""
+    ms = plan.scenario.metrics
+    keep = {ms.y, ms.y_d, ms.u}
+    return replace(plan, record=tuple((c, r) for c, r in plan.record if c in keep))
+
+
 def execute_run(task: RunTask, work_dir: Path | None = None) -> dict[str, Any]:
     """Run one co-simulation of a study in this process; never raises for a failing run.
 
@@ -97,8 +106,17 @@ def execute_run(task: RunTask, work_dir: Path | None = None) -> dict[str, Any]:
             work_dir = Path(tmp.name)
         algorithm = "jacobi" if task.engine == "libcosim" else None
         plan = bind(task.scenario, algorithm)
+        full_offsets = None
+        if tmp is not None:
+            # result.csv is not kept: record only the columns the summary reads (reading and
+            # writing the others cost about a quarter of a paper run's step); the summary still
+            # says how every recorded column of the scenario is offset, as `nfbc run` writes it
+            full_offsets = sample_offsets(plan)
+            plan = summary_columns_only(plan)
         deadline = _Deadline(task.timeout)
         outcome, summary = run(plan, work_dir, engine=task.engine, progress=deadline)
+        if full_offsets is not None:
+            summary["sample_offsets"] = full_offsets
         metrics = summary.get("metrics") or {}
         stats = y_stats(summary)
         status, message = classify(outcome.status, outcome.message, deadline.fired, metrics,

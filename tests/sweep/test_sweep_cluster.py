@@ -58,6 +58,12 @@ def test_study_on_two_workers_equals_the_serial_runs(cluster, payload_scenario, 
         worker_path = run_summary["fmus"]["plant"]["path"]
         assert "nfbc-fmus" in worker_path and worker_path != str(summary["fmus"]["plant"]["path"])
         assert run_summary["fmus"]["plant"]["sha256"] == summary["fmus"]["plant"]["sha256"]
+        # the worker recorded only the summary's columns (its result.csv is not kept): the
+        # same summary as the serial run, which recorded all of them
+        same = ("status", "steps_completed", "rows", "last_time", "max_abs_y", "y_finite",
+                "sample_offsets", "events", "start_values")
+        assert {k: run_summary[k] for k in same} == {k: summary[k] for k in same}
+        assert run_summary["metrics"] == json.loads(json.dumps(summary["metrics"]))
     k = [r["values"]["plant.k"] for r in recs]
     assert k[:2] == [0.75 * 6.77, 6.77]
     rows = (out / "runs.csv").read_text().splitlines()
