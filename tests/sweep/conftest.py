@@ -45,19 +45,49 @@ def sleeper_fmu(tmp_path_factory) -> Path:
     return Path(FmuBuilder.build_FMU(HERE / "standins" / "nfbc_sweep_sleeper.py", dest=out))
 
 
-@pytest.fixture(scope="session")
-def cluster():
-    """A real LocalCluster: two worker processes, one thread each. Yields its address."""
-    import logging
+class _SharedCluster:
+    """A real LocalCluster (two worker processes, one thread each), started for the first test
+    that uses it and shared by the tests that follow it and use it too (make test runs them in a
+    row: tests/conftest.py), closed as soon as the next test does not (an idle cluster still
+    costs about 6 % of a core in heartbeats)."""
 
-    from distributed import LocalCluster
+    def __init__(self):
+        self._lc = None
 
-    lc = LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                      dashboard_address=":0", silence_logs=logging.ERROR)
-    try:
-        yield lc.scheduler_address
-    finally:
-        lc.close()
+    def address(self) -> str:
+        if self._lc is None:
+            import logging
+
+            from distributed import LocalCluster
+
+            self._lc = LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                    dashboard_address=":0", silence_logs=logging.ERROR)
+        return self._lc.scheduler_address
+
+    def close(self) -> None:
+        lc, self._lc = self._lc, None
+        if lc is not None:
+            lc.close()
+
+
+_CLUSTER = _SharedCluster()
+
+
+@pytest.fixture
+def cluster() -> str:
+    """The address of the shared LocalCluster (:class:`_SharedCluster`)."""
+    return _CLUSTER.address()
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_teardown(item, nextitem):
+    yield
+    if nextitem is None or "cluster" not in nextitem.fixturenames:
+        _CLUSTER.close()
+
+
+def pytest_sessionfinish(session):
+    _CLUSTER.close()
 
 
 @pytest.fixture
