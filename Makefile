@@ -20,7 +20,7 @@ demo: $(STAMP)
 # The suite on TEST_WORKERS processes (pytest-xdist), a test file's tests in one of them (their
 # module fixtures computed once); the project's FMUs are built once for all (tests/conftest.py).
 # The files are handed out in xdist groups, in the order tests/conftest.py gives them: the files
-# using the session's Dask cluster together and first (one cluster; the longest group), then the
+# using the shared Dask cluster together and first (one cluster; the longest group), then the
 # files with slow tests, then the rest (--no-loadscope-reorder keeps that order).
 # One OpenBLAS thread per process: numpy's and scipy's OpenBLAS each start a thread per core, and
 # with two test processes on two cores those threads oversubscribe them (full suite, -n 2: 314 s

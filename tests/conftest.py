@@ -4,11 +4,12 @@ into the working tree), and project roots holding copies of them (``nfbc_testing
 Plain helpers that test modules import are in the package ``nfbc_testing`` beside this file.
 
 Under pytest-xdist (``make test``: ``--dist loadgroup --no-loadscope-reorder``) the work is handed
-out a test file at a time (its module fixtures computed once), as :func:`pytest_collection_modifyitems`
-groups and orders it: the files whose tests run studies on the session's Dask cluster (fixture
-``cluster``, tests/sweep/conftest.py) form one group, so one worker starts that cluster once for
-all of them; that group goes first (it is the longest), then the files holding ``slow`` tests,
-then the rest, so that no long file is left to run alone at the end.
+out a test file at a time (its module fixtures computed once), grouped and ordered by
+:func:`pytest_collection_modifyitems`: the files whose tests run studies on the shared Dask
+cluster (fixture ``cluster``, tests/sweep/conftest.py) form one group, so one worker starts that
+cluster once for all of them (and closes it after the last); that group goes first (it is the
+longest), then the files holding ``slow`` tests, then the rest, so that no long file is left to
+run alone at the end.
 """
 from __future__ import annotations
 

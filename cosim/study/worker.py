@@ -109,7 +109,7 @@ def execute_run(task: RunTask, work_dir: Path | None = None) -> dict[str, Any]:
         full_offsets = None
         if tmp is not None:
             # result.csv is not kept: record only the columns the summary reads (reading and
-            # writing the others cost about a quarter of a paper run's step); the summary still
+            # writing the others cost about 15 % of an envelope run's CPU); the summary still
             # says how every recorded column of the scenario is offset, as `nfbc run` writes it
             full_offsets = sample_offsets(plan)
             plan = summary_columns_only(plan)
