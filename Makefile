@@ -6,12 +6,16 @@ STAMP  := $(VENV)/.installed
 
 .PHONY: demo test bench envelope venv valgrind sanitize clean
 
+# An editable install's own modules get their bytecode here, as pip gives an installed package's
+# (an environment with PYTHONDONTWRITEBYTECODE=1 would otherwise compile them in every process:
+# ~35 ms CPU per `nfbc run`, more per test process); a module edited later is compiled again.
 venv: $(STAMP)
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[dev]'
+	$(PY) -m compileall -q cosim fmu_src plant_model tests
 	touch $(STAMP)
 
 demo: $(STAMP)
