@@ -286,6 +286,9 @@ class NeuroFuzzyController(SampledSlave, ProjectSlave):
         by_name = {v.name: vr for vr, v in self.vars.items()}
         self._out_slot = {by_name[name]: i for i, name in enumerate(self._out_names)}
         self._out_index = {name: i for i, name in enumerate(self._out_names)}
+        # the outputs _outputs_now sets itself: y_i (finite), tracking_start, t (master's time)
+        self._fixed_slots = (self._out_index.get("y_i"), self._out_index["tracking_start"],
+                             self._out_index.get("t"))
         self._vr_u = by_name["u"]
 
     # -- registration ------------------------------------------------------------------------
@@ -370,14 +373,12 @@ class NeuroFuzzyController(SampledSlave, ProjectSlave):
             return None
         if st is not self._flat_of or st.k != self._flat_k:
             flat = self._read(st)
-            i = self._out_index.get("y_i")
-            if i is not None and not math.isfinite(flat[i]):
-                flat[i] = 0.0             # the identified model drifted away (core: NaN, a gap)
-            start = self.tracking_start()
-            flat[self._out_index["tracking_start"]] = start
-            i = self._out_index.get("t")
-            if i is not None:   # the master's time of the last sample (the core's is tracking time)
-                flat[i] = self.start_time + (st.k - 1) * self._cfg.T
+            i_yi, i_start, i_t = self._fixed_slots
+            if i_yi is not None and not math.isfinite(flat[i_yi]):
+                flat[i_yi] = 0.0          # the identified model drifted away (core: NaN, a gap)
+            flat[i_start] = self.start_time + self._cfg.commissioning_time   # tracking_start()
+            if i_t is not None:   # the master's time of the last sample (the core's: tracking)
+                flat[i_t] = self.start_time + (st.k - 1) * self._cfg.T
             self._flat, self._flat_of, self._flat_k = flat, st, st.k
         return self._flat
 
@@ -388,6 +389,14 @@ class NeuroFuzzyController(SampledSlave, ProjectSlave):
     def _use(self, ctrl) -> None:
         self._read = ctrl.output_reader(self._out_names)
         self._flat_of = None
+        self._calls = self._calls_of(ctrl)
+
+    @staticmethod
+    def _calls_of(ctrl):
+        """The step and bridge functions :meth:`SampledSlave._take_samples` calls (built once
+        per controller, not per step)."""
+        return (lambda s, y, r, gap: ctrl.step(s, y, r, after_gap=gap),
+                lambda s, y, r: ctrl.bridge(s, y, r, identify=False))
 
     def get_real(self, vrs):
         st = self.state
@@ -463,7 +472,7 @@ class NeuroFuzzyController(SampledSlave, ProjectSlave):
         chosen = self._applied
         if self._params_changed:
             chosen = {name: self.params[name] for name in self.host_set}
-        if chosen != self._applied:
+        if chosen is not self._applied and chosen != self._applied:
             current = cfg.parameters()
             changed = [n for n in chosen if current.get(n) != chosen[n]]
             fixed = [n for n in changed if n not in cfg.tunable]
@@ -473,11 +482,9 @@ class NeuroFuzzyController(SampledSlave, ProjectSlave):
             cfg, ctrl, chosen = self._configure()
         y = float(self.y)
         y_ref = float(self.y_ref) if cfg.ref_source == "external" else None
-        self.state = self._take_samples(
-            plan, self.state, t, y, y_ref,
-            step=lambda s, y, r, gap: ctrl.step(s, y, r, after_gap=gap),
-            bridge=lambda s, y, r: ctrl.bridge(s, y, r, identify=False),
-            copy=ControllerState.copy)
+        step, bridge = self._calls if ctrl is self._ctrl else self._calls_of(ctrl)
+        self.state = self._take_samples(plan, self.state, t, y, y_ref, step=step, bridge=bridge,
+                                        copy=ControllerState.copy)
         self._warn_coarse(plan, h, cfg.T)
         if ctrl is not self._ctrl:
             self._use(ctrl)

@@ -76,7 +76,17 @@ class CompiledStep:
         self.function, self.n_state = function, n_state
         self.coefficients, self.reference = coefficients, reference
         self._state = ctypes.c_double * n_state
-        self._last: tuple = (None, None)   # (parameters, their ctypes coefficients): few changes
+        self._last: tuple = (None, None, 0)   # (parameters, their ctypes coefficients, count)
+        self._fn = None                     # the entry point, without argtypes (see __call__)
+
+    def _entry(self, lib: ctypes.CDLL):
+        # A function object of its own, without argtypes: ctypes converts each argument in C
+        # (no from_param call per argument); the arguments are passed as the C step declares
+        # them: ctypes arrays for the pointers, Python ints (C int) and c_double objects.
+        fn = lib[self.function]
+        fn.restype = ctypes.c_int
+        self._fn = fn
+        return fn
 
     def __call__(self, x, u: float, h: float, p, substeps: int) -> np.ndarray:
         lib = library()
@@ -85,17 +95,19 @@ class CompiledStep:
         # the reference's checks, in its order, with plain floats for the state
         if not (h > 0.0 and math.isfinite(h)):
             raise ValueError(f"step size h={h!r}: must be finite and > 0")
-        x = np.asarray(x, dtype=float)
+        if type(x) is not np.ndarray or x.dtype != np.float64 or not x.flags.c_contiguous:
+            x = np.ascontiguousarray(x, dtype=float)
         if x.shape != (self.n_state,):   # what the reference refuses when it unpacks the state
             return self.reference(x, u, h, p, substeps)
         if not (all(map(math.isfinite, x.tolist())) and math.isfinite(u)):
             raise ValueError(f"plant state {x!r} or input u={u!r} is not finite")
-        if self._last[0] is not p:
+        last = self._last
+        if last[0] is not p:
             values = self.coefficients(p)
-            self._last = (p, (ctypes.c_double * len(values))(*values))
-        state = self._state.from_buffer_copy(np.ascontiguousarray(x))
-        coefficients = self._last[1]
-        if getattr(lib, self.function)(coefficients, len(coefficients), state, self.n_state,
-                                       float(u), float(h), substeps):
+            last = self._last = (p, (ctypes.c_double * len(values))(*values), len(values))
+        state = self._state.from_buffer_copy(x)
+        fn = self._fn or self._entry(lib)
+        if fn(last[1], last[2], state, self.n_state, ctypes.c_double(u), ctypes.c_double(h),
+              substeps):
             return self.reference(x, u, h, p, substeps)   # refused (never for these sizes)
         return np.frombuffer(state)      # the new state, in the buffer the step wrote

@@ -63,6 +63,8 @@ class _Parameter:
 class PlantSlave(ProjectSlave):
     """Base of the plant FMUs: ``x``, ``u``, ``x0``, ``substeps`` and the parameters as attributes."""
 
+    _substeps_of: tuple = (None, None, 0)   # (h, substeps, substeps_for(h, substeps)) last used
+
     params_type: type
     parameter_names: tuple[str, ...] = ()
     tunable_names: frozenset = frozenset()
@@ -106,8 +108,12 @@ class PlantSlave(ProjectSlave):
         u = float(self.u)
         if not math.isfinite(u):
             raise ValueError(f"input u={u!r} is not finite")
-        x = self.integrate(self.x, u, h, p, substeps_for(h, self.substeps))
-        if not all(map(math.isfinite, x.tolist())):
+        sub = self._substeps_of
+        if sub[0] != h or sub[1] != self.substeps:   # the same count for every step of h
+            sub = self._substeps_of = (h, self.substeps, substeps_for(h, self.substeps))
+        x = self.integrate(self.x, u, h, p, sub[2])
+        xs = x.tolist()
+        if not all(map(math.isfinite, xs)):
             raise FloatingPointError(f"the plant state became non-finite: {x!r}")
         self.x, self._p = x, p
         if dirty:

@@ -26,6 +26,8 @@ from __future__ import annotations
 
 import ctypes
 import math
+import struct
+from array import array
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -374,23 +376,35 @@ class FastStep:
         self.km = km
         self._profile = None
         self._prof_addr, self._n_prof = None, 0
-        self.sc = np.zeros(len(SCALARS))         # in the order of SCALARS (the library's, checked)
-        self._fn = lib.nfbc_step
-        self._m, self._c = km.address, ctypes.addressof(self.consts)
-        self._sc = self.sc.ctypes.data
+        # The call's arguments, prepared once: the entry point without ctypes argtypes (each
+        # argument converted by ctypes' C code, no from_param call per argument), the pointers
+        # as c_void_p objects (a bare int would be passed as a C int), y and r in two c_double
+        # objects set per call; the scalars in an array('d') written with one pack_into.
+        self.sc = array("d", bytes(8 * len(SCALARS)))   # in the order of SCALARS (checked)
+        self._pack = struct.Struct(f"{len(SCALARS)}d").pack_into
+        self._fn = lib.lib["nfbc_step"]           # a new function object: no argtypes
+        self._fn.restype = ctypes.c_int32
+        self._y, self._r = ctypes.c_double(), ctypes.c_double()
+        self._m = ctypes.c_void_p(km.address)
+        self._c = ctypes.c_void_p(ctypes.addressof(self.consts))
+        self._sc = ctypes.c_void_p(self.sc.buffer_info()[0])
+        self._n_sc = ctypes.c_int32(len(SCALARS))
+        self._prof = (None, ctypes.c_int32(0))
         n_act = mdl.n_params if act is None else len(act)
         self._p_dims = (mdl.n_params, n_act)   # the covariance of either phase
         self._sizes = (ctrl.observer.n, mdl.n_params, None, N, N, cfg.ref_order, m * ctrl.n_w,
                        m + 1, 1 + 4 * m, m)
         self._cached = None
         self._state = None
-        self._t_addr = 0
+        self._t_addr = None
 
     def profile(self, on: bool = True) -> None:
         """Start (reset) or stop timing the parts of every completed step (:meth:`timings`)."""
         self._profile = np.zeros(len(PROFILE_PARTS) + 1) if on else None
         self._prof_addr = None if self._profile is None else self._profile.ctypes.data
         self._n_prof = 0 if self._profile is None else self._profile.size
+        self._prof = (None if self._prof_addr is None else ctypes.c_void_p(self._prof_addr),
+                      ctypes.c_int32(self._n_prof))
 
     def timings(self) -> dict[str, float]:
         """Mean time per completed step of each part since :meth:`profile` [us]."""
@@ -438,25 +452,27 @@ class FastStep:
             _fill(table, {**{name: a.ctypes.data for name, a in zip(_STATE, arrs)},
                           **{f"n_{name}": a.size for name, a in zip(_STATE, arrs)}})
             self._cached, self._state = arrs, table
-            self._t_addr = ctypes.addressof(table)
+            self._t_addr = ctypes.c_void_p(ctypes.addressof(table))
             self._pd = arrs[2].shape[0]
         adaptive = self.adaptive is not None and state.phase == 0 and 0 < state.k < self.n_comm
         if adaptive:                           # its errors first (they depend on comm, k, y only)
             self.adaptive(state.comm.copy(), state.k, y)
         sc = self.sc
-        sc[0], sc[1], sc[2], sc[3] = state.k, state.y_prev, state.u, state.id_level
-        sc[4], sc[5], sc[6], sc[7] = state.id_quiet, state.k_change, state.phase, self._pd
-        if self._fn(self._m, self._c, self._t_addr, self._sc, 8, y, r, self._prof_addr,
-                    self._n_prof):
+        self._pack(sc, 0, state.k, state.y_prev, state.u, state.id_level, state.id_quiet,
+                   state.k_change, state.phase, self._pd)
+        self._y.value, self._r.value = y, r
+        prof = self._prof
+        if self._fn(self._m, self._c, self._t_addr, self._sc, self._n_sc, self._y, self._r,
+                    prof[0], prof[1]):
             return None
-        u = float(sc[2])
+        u = sc[2]
         if state.phase == 1 and self.a_filter > 0.0:
             u = self.a_filter * state.u + (1.0 - self.a_filter) * u   # output filter (noise.py)
         if adaptive:                           # the excitation, from the observer's new estimate
             u = self.adaptive(state.comm, state.k, y, float(state.xe[1]))
             if math.isfinite(self.u_max):
                 u = min(max(u, -self.u_max), self.u_max)
-        state.id_level, state.id_quiet = float(sc[3]), int(sc[4])
+        state.id_level, state.id_quiet = sc[3], int(sc[4])
         state.u, state.y_prev, state.y_raw = u, y, y
         state.missing = state.frozen = 0
         state.sensor_ok = 1.0

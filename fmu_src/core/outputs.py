@@ -5,6 +5,7 @@ A mixin of :class:`fmu_src.core.stack.Controller`.
 """
 from __future__ import annotations
 
+from operator import itemgetter
 from typing import Callable
 
 from .state import ControllerState
@@ -66,13 +67,16 @@ class Outputs:
         gather = [pos[name] if name in pos else first + constants.index(known.get(name, 0.0))
                   for name in names]
 
+        # one C-level gather (itemgetter of two or more positions gives a tuple)
+        pick = itemgetter(*gather) if len(gather) >= 2 else (lambda row: [row[i] for i in gather])
+
         def read(s: ControllerState) -> list:
-            base = [s.u, float(s.phase), (s.k - 1 - n_comm) * T, float(s.xi[0]), s.sensor_ok,
+            base = [s.u, float(s.phase), (s.k - 1 - n_comm) * T, s.xi.item(0), s.sensor_ok,
                     sum(map(abs, s.K.ravel().tolist()))]
             base += s.xe.tolist()
             base += s.diag.tolist()
             base += constants
-            return [base[i] for i in gather]
+            return list(pick(base))
         return read
 
     def outputs(self, state: ControllerState) -> dict[str, float]:

@@ -79,19 +79,24 @@ class SensorChecks:
         with an error naming it (the state is kept as it was).
         """
         xe, b = s.xe, self._x_bounds
-        # element by element on Python floats: 0.9 us against 3.6 us for np.all(np.abs(xe) <= b)
-        # on these five values, every sample (a NaN fails either way)
-        if not (all(abs(v) <= w for v, w in zip(xe.tolist(), self._x_bound_list))
-                and abs(s.u) <= self.config.u_bound):
-            names = self._x_names
-            for j in range(len(xe)):
-                if not abs(xe[j]) <= b[j]:
-                    raise ControllerError(
-                        f"the estimate {names[j]}={xe[j]:.4g} ran away (bound {b[j]:.3g}) at "
-                        f"t={self.time(s) - self.config.T:.4f} s: the measurements are not those "
-                        "of a plant the controller can follow (sensor fault, or a plant beyond "
-                        "its class); x_hat=" + np.array2string(xe, precision=4))
-            raise ControllerError(
-                f"the control u={s.u:.4g} ran away (u_bound {self.config.u_bound:g}) at "
-                f"t={self.time(s) - self.config.T:.4f} s: the measurements are not those of a "
-                "plant the controller can follow (sensor fault, or a plant beyond its class)")
+        # element by element on Python floats, a plain loop (no generator): 0.7 us against
+        # 1.5 us for all(<generator>) and 3.6 us for np.all(np.abs(xe) <= b) on these five
+        # values, every sample (a NaN fails either way)
+        for v, w in zip(xe.tolist(), self._x_bound_list):
+            if not abs(v) <= w:
+                break
+        else:
+            if abs(s.u) <= self.config.u_bound:
+                return
+        names = self._x_names
+        for j in range(len(xe)):
+            if not abs(xe[j]) <= b[j]:
+                raise ControllerError(
+                    f"the estimate {names[j]}={xe[j]:.4g} ran away (bound {b[j]:.3g}) at "
+                    f"t={self.time(s) - self.config.T:.4f} s: the measurements are not those "
+                    "of a plant the controller can follow (sensor fault, or a plant beyond "
+                    "its class); x_hat=" + np.array2string(xe, precision=4))
+        raise ControllerError(
+            f"the control u={s.u:.4g} ran away (u_bound {self.config.u_bound:g}) at "
+            f"t={self.time(s) - self.config.T:.4f} s: the measurements are not those of a "
+            "plant the controller can follow (sensor fault, or a plant beyond its class)")

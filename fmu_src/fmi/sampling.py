@@ -43,6 +43,10 @@ class StepPlan:
     #                      h = n T); 0 for a step ending on or before the next instant
 
 
+# the plans of a step that ends on or before the next instant, bridging nothing (nearly every step)
+_PLAIN = {True: StepPlan(0, True, 0), False: StepPlan(0, False, 0)}
+
+
 class SampleClock:
     """Sample instants ``t0 + j T`` in the master's time.
 
@@ -90,7 +94,7 @@ class SampleClock:
         beyond = end - (nxt - j)               # periods past the next instant
         if beyond <= tol:
             new = (nxt, 0.0) if beyond >= -tol else (j, end)
-            return StepPlan(bridge, take, 0), new
+            return (StepPlan(bridge, take, 0) if bridge else _PLAIN[take]), new
         whole = round(end)
         if abs(end - whole) <= tol:
             return StepPlan(bridge, take, j + whole - nxt + 1), (j + whole, 0.0)
