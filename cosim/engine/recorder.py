@@ -33,7 +33,7 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 import orjson
 
-__all__ = ["CsvRecorder", "write_summary", "read_result", "format_rows"]
+__all__ = ["CsvRecorder", "write_summary", "read_result", "format_rows", "plain"]
 
 _NUMPY = orjson.OPT_SERIALIZE_NUMPY
 
@@ -198,20 +198,21 @@ class CsvRecorder:
         return np.array(out, dtype=float)
 
 
-def _jsonable(x: Any) -> Any:
+def plain(x: Any) -> Any:
+    """JSON-ready copy: numpy scalars to Python, non-finite floats to None, paths to str (the
+    summary here, the study's records in cosim.study)."""
     if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
+        return {str(k): plain(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
+        return [plain(v) for v in x]
     if isinstance(x, Path):
         return str(x)
-    if isinstance(x, (np.floating, float)):
-        x = float(x)
-        return x if math.isfinite(x) else None
-    if isinstance(x, np.integer):
-        return int(x)
-    if isinstance(x, np.bool_):
+    if isinstance(x, (bool, np.bool_)):
         return bool(x)
+    if isinstance(x, (int, np.integer)):
+        return int(x)
+    if isinstance(x, (float, np.floating)):
+        return float(x) if math.isfinite(x) else None
     return x
 
 
@@ -219,7 +220,7 @@ def write_summary(out_dir: Path, summary: dict[str, Any]) -> Path:
     """Write ``DIR/summary.json`` (non-finite floats become ``null``)."""
     path = Path(out_dir) / "summary.json"
     tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(_jsonable(summary), indent=2, allow_nan=False) + "\n",
+    tmp.write_text(json.dumps(plain(summary), indent=2, allow_nan=False) + "\n",
                    encoding="utf-8")
     tmp.replace(path)
     return path
