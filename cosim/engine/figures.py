@@ -351,26 +351,37 @@ def _error(d: dict):
     return np.where(d["time"] >= 0, d["y"] - d["y_d"], np.nan)
 
 
+def _tracking_frame(canvas, t, d: dict, y_label: str):
+    """The frame of Figs. 4 and 5: a tracking panel above an error panel, y_d and y drawn."""
+    fig = _figure(figsize=(9, 5.5))
+    ax1, ax2 = fig.subplots(2, 1, sharex=True, gridspec_kw={"height_ratios": [3, 1.3]})
+    canvas.line(ax1, t, d["y_d"], "k--", lw=1.2, label="$y_d$")
+    canvas.line(ax1, t, d["y"], "C0", lw=1.0, label=y_label)
+    return fig, ax1, ax2
+
+
+def _error_panel(canvas, ax1, ax2, t, e) -> None:
+    """The error panel of Figs. 4 and 5, and the commissioning shading of both panels."""
+    canvas.line(ax2, t, e, "C0", lw=0.8)
+    ax2.set_ylabel("$y - y_d$ [rad]")
+    ax2.set_xlabel("time [s]")
+    for ax in (ax1, ax2):
+        _shade(ax, t)
+
+
 def _tracking_payload(canvas, d: dict) -> bool | None:
     """Paper Fig. 4: y and y_d with the payload (runs whose payload changes)."""
     t, e, mp = d["time"], _error(d), d.get("m_p")
     if e is None or mp is None or not np.ptp(mp) > 0 or canvas is None:
         return e is not None and mp is not None and np.ptp(mp) > 0
-    fig = _figure(figsize=(9, 5.5))
-    ax1, ax2 = fig.subplots(2, 1, sharex=True, gridspec_kw={"height_ratios": [3, 1.3]})
-    canvas.line(ax1, t, d["y_d"], "k--", lw=1.2, label="$y_d$")
-    canvas.line(ax1, t, d["y"], "C0", lw=1.0, label="$y = x_1$")
+    fig, ax1, ax2 = _tracking_frame(canvas, t, d, "$y = x_1$")
     ax1.set_ylabel("link angle [rad]")
     axp = ax1.twinx()
     canvas.step_post(axp, t, mp, "C3", lw=0.8, alpha=0.7)
     axp.set_ylabel("payload $m_p$ [kg]", color="C3")
     ax1.legend(loc="upper right")
     ax1.set_title("Tracking under payload change (paper Fig. 4)")
-    canvas.line(ax2, t, e, "C0", lw=0.8)
-    ax2.set_ylabel("$y - y_d$ [rad]")
-    ax2.set_xlabel("time [s]")
-    for ax in (ax1, ax2):
-        _shade(ax, t)
+    _error_panel(canvas, ax1, ax2, t, e)
     ax2.set_xlim(ax1.get_xlim())
     canvas.save(fig, "fig4_tracking_payload.png", right=0.75)
 
@@ -380,10 +391,7 @@ def _tracking(canvas, d: dict) -> bool | None:
     t, e, have = d["time"], _error(d), set(d)
     if e is None or canvas is None:
         return e is not None
-    fig = _figure(figsize=(9, 5.5))
-    ax1, ax2 = fig.subplots(2, 1, sharex=True, gridspec_kw={"height_ratios": [3, 1.3]})
-    canvas.line(ax1, t, d["y_d"], "k--", lw=1.2, label="$y_d$")
-    canvas.line(ax1, t, d["y"], "C0", lw=1.0, label="$y$")
+    fig, ax1, ax2 = _tracking_frame(canvas, t, d, "$y$")
     if "x_hat[1]" in have:
         canvas.line(ax1, t, d["x_hat[1]"], "C1:", lw=1.2, label=r"$\hat y = \hat x_1$")
     if "y_i" in have:
@@ -391,11 +399,7 @@ def _tracking(canvas, d: dict) -> bool | None:
     ax1.set_ylabel("[rad]")
     ax1.legend(loc="upper right", fontsize=8)
     ax1.set_title("Tracking (paper Fig. 5)")
-    canvas.line(ax2, t, e, "C0", lw=0.8)
-    ax2.set_ylabel("$y - y_d$ [rad]")
-    ax2.set_xlabel("time [s]")
-    for ax in (ax1, ax2):
-        _shade(ax, t)
+    _error_panel(canvas, ax1, ax2, t, e)
     canvas.save(fig, "fig5_tracking.png")
 
 
