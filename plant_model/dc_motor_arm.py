@@ -128,7 +128,12 @@ def to_normal_form(x, p: DcMotorArmParams) -> np.ndarray:
 
 
 def exact_model(p: DcMotorArmParams):
-    """``model(zeta) -> (drift, beta)`` of the normal form (exact-model baseline)."""
+    """``model(zeta) -> (drift, beta)`` of the normal form (exact-model baseline).
+
+    The model declares ``kernel_plant = ("dc_motor_arm", {parameter: value})``: the compiled
+    kernel (``fmu_src/core/_kernel.c``) has this arithmetic too, and the controller then runs it
+    there, told these parameters (fmu_src.core.kernel.KernelModel).
+    """
     G = p.m * p.g * p.l
 
     def model(zeta):
@@ -136,4 +141,5 @@ def exact_model(p: DcMotorArmParams):
         i = (p.J_t * a + p.b * om + G * math.sin(th)) / p.K
         alpha = (p.K * (-p.R * i - p.K * om) / p.L - p.b * a - G * math.cos(th) * om) / p.J_t
         return np.array([om, a, alpha]), p.K / (p.J_t * p.L)
+    model.kernel_plant = ("dc_motor_arm", {f.name: getattr(p, f.name) for f in fields(p)})
     return model

@@ -93,9 +93,6 @@ class ExactModelController(NeuroFuzzyController):
             values[f.name] = float(v) if isinstance(v, (int, float)) else v
         return cls(**values), factory
 
-    def _model(self, zeta):
-        return self._exact(zeta)
-
     def _configure(self):
         chosen = {name: self.params[name] for name in self.host_set}
         cfg = base_config(self.base).with_parameters(chosen)
@@ -109,7 +106,7 @@ class ExactModelController(NeuroFuzzyController):
             raise ValueError(f"configuration {self.base!r} is not in normal-form coordinates "
                              "(f_i = 0, g_i = 1 for i < m); the exact model is")
         self._configured_base = self.base
-        return cfg, Controller(cfg, model=self._model), chosen
+        return cfg, Controller(cfg, model=_ToldModel(self)), chosen
 
     # -- ProjectSlave hooks ------------------------------------------------------------------
     def initialize(self):
@@ -140,3 +137,21 @@ class ExactModelController(NeuroFuzzyController):
             p, factory = self._plant_params()
             self._p, self._exact = p, factory(p)
         super().after_restore()
+
+
+class _ToldModel:
+    """The model the controller is given: the slave's current exact model (replaced when a told
+    parameter changes), and its ``kernel_plant`` (the plant kind and told parameters by which the
+    compiled kernel runs the same model)."""
+
+    __slots__ = ("_slave",)
+
+    def __init__(self, slave: ExactModelController):
+        self._slave = slave
+
+    def __call__(self, zeta):
+        return self._slave._exact(zeta)
+
+    @property
+    def kernel_plant(self):
+        return self._slave._exact.kernel_plant

@@ -7,6 +7,7 @@ and controller given the true plant functions) and for plots of identified again
 from __future__ import annotations
 
 import math
+from dataclasses import fields
 
 import numpy as np
 
@@ -41,6 +42,10 @@ def exact_model(p: FlexibleJointParams):
     The arithmetic of :func:`from_normal_form` and ``flexible_joint._normal_form`` written out on
     floats (the same quantities to rounding, about 20 times faster: the exact-model anchor calls it
     a few dozen times per sample). ``beta`` does not depend on the state.
+
+    The model declares ``kernel_plant = ("flexible_joint", {parameter: value})``: the compiled
+    kernel (``fmu_src/core/_kernel.c``) has this arithmetic too, and the controller then runs it
+    there, told these parameters (fmu_src.core.kernel.KernelModel).
     """
     k, d, r, M, J = p.k, p.d, p.r, p.M, p.J_eq
     G = (p.m_l * p.a + p.m_p * p.b) * p.g
@@ -70,4 +75,5 @@ def exact_model(p: FlexibleJointParams):
         r4 = (kr * z2 + dr * xd2 - kr2 * x4 - c4 * xd4) / J
         alpha = (G * s1 / M) * z2 * z2 + g1 * xd2 + g2 * f2 + g3 * xd4 + g4 * r4
         return np.array([z2, z3, z4, alpha]), beta
+    model.kernel_plant = ("flexible_joint", {f.name: getattr(p, f.name) for f in fields(p)})
     return model

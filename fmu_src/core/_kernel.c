@@ -36,6 +36,7 @@ _Static_assert(MAXN <= NFBC_RK4_MAXN, "the observer's state fits one RK4 step (r
 #define MAXR 256         /* rules of one network, and memberships of one network in all */
 #define MAXP 64          /* identified parameters of the one-call step */
 #define MAXV (2 * MAXN + 2)  /* the affine forms' variables: x_hat (m), y_d..y_d^(m), 1 */
+#define MAXPL 16         /* told parameters of an exact plant model */
 
 /* ---- declared layouts ------------------------------------------------------------------------
  * X(name) for scalars, X(name, capacity) for arrays; int32_t and double fields. */
@@ -51,10 +52,24 @@ _Static_assert(MAXN <= NFBC_RK4_MAXN, "the observer's state fits one RK4 step (r
 
 /* The model of a known chain with the last equation identified: m, n (m + 1 with sigma_hat),
  * has_f, has_g (f_m, g_m identified), known f_m, g_m otherwise, bounds of g_m, the chain's f[m-1],
- * g[m-1], observer gains gain[n], Jinv[m * m] (row-major); the networks fnet, gnet. */
-#define NFBC_MODEL_INTS(X) X(m) X(n) X(has_f) X(has_g)
+ * g[m-1], observer gains gain[n], Jinv[m * m] (row-major); the networks fnet, gnet.
+ * kind: which last equation the observer, the identified system and the control law use: the
+ * identified one (KIND_identified), or a plant's exact normal form (the exact-model baseline, below),
+ * whose n_plant told parameters are plant[], in the order its parameter list declares; the
+ * identification and the identified f_hat, g_hat (diagnostics) use the networks in either case. */
+#define NFBC_MODEL_INTS(X) X(m) X(n) X(has_f) X(has_g) X(kind) X(n_plant)
 #define NFBC_MODEL_DOUBLES(X) X(f_m) X(g_m) X(g_lo) X(g_hi)
-#define NFBC_MODEL_DOUBLE_ARRAYS(X) X(f, MAXN) X(g, MAXN) X(gain, MAXN) X(Jinv, MAXN * MAXN)
+#define NFBC_MODEL_DOUBLE_ARRAYS(X) \
+    X(f, MAXN) X(g, MAXN) X(gain, MAXN) X(Jinv, MAXN * MAXN) X(plant, MAXPL)
+
+/* The exact models' kinds X(name, order) (their ids are their positions), and each plant's told
+ * parameters X(name, rule): rule 1 must be > 0, 0 must be >= 0 (every one finite); the names and
+ * rules of plant_model's FlexibleJointParams (Table 1) and DcMotorArmParams. */
+#define NFBC_MODEL_KINDS(X) X(identified, 0) X(flexible_joint, 4) X(dc_motor_arm, 3)
+#define NFBC_FLEXIBLE_JOINT_PARAMS(X) \
+    X(a, 1) X(b, 0) X(J_m, 1) X(J_s, 1) X(J_l, 1) X(J_p, 0) X(m_l, 1) X(m_p, 0) X(k, 1) X(d, 0) \
+    X(c_m, 0) X(c_l, 0) X(r, 1) X(g, 0)
+#define NFBC_DC_MOTOR_ARM_PARAMS(X) X(J, 1) X(b, 0) X(K, 1) X(R, 1) X(L, 1) X(m, 0) X(l, 0) X(g, 0)
 
 /* Constants of the one-call step (kernel.py: FastStep). The arrays are row-major and dense (an
  * N x N matrix in the first N * N entries, N = m + 1); active[n_act] are parameter indices;
@@ -120,6 +135,13 @@ typedef struct {
 
 #define SCALAR_INDEX(name) C_##name,
 enum { NFBC_SCALARS(SCALAR_INDEX) C_COUNT };
+#define KIND_INDEX(name, order) KIND_##name,
+enum { NFBC_MODEL_KINDS(KIND_INDEX) KIND_COUNT };
+#define FJ_INDEX(name, rule) FJ_##name,
+enum { NFBC_FLEXIBLE_JOINT_PARAMS(FJ_INDEX) FJ_COUNT };
+#define DC_INDEX(name, rule) DC_##name,
+enum { NFBC_DC_MOTOR_ARM_PARAMS(DC_INDEX) DC_COUNT };
+_Static_assert(FJ_COUNT <= MAXPL && DC_COUNT <= MAXPL, "the told parameters fit the descriptor");
 
 /* ---- the layout tables (nfbc_layout) ----------------------------------------------------------
  * kind: 'i' int32, 'd' double, 'p' pointer to double, 'a' nfbc_anfis (nested), 'x' index into the
@@ -160,17 +182,33 @@ static const nfbc_field state_fields[] = {
 #undef LAYOUT_T
 static const nfbc_field scalar_fields[] = {NFBC_SCALARS(T_SCALAR) END};
 static const nfbc_field capacities[] = {
-    {"MAXN", 'k', 0, MAXN}, {"MAXR", 'k', 0, MAXR}, {"MAXP", 'k', 0, MAXP}, END};
+    {"MAXN", 'k', 0, MAXN}, {"MAXR", 'k', 0, MAXR}, {"MAXP", 'k', 0, MAXP},
+    {"MAXPL", 'k', 0, MAXPL}, END};
+/* kinds: offset the id, count the order (0: any); a plant's parameters: kind 'P' (> 0) or 'N'
+ * (>= 0), offset the byte offset in plant[] */
+#define T_KIND(name, order) {#name, 'm', KIND_##name, order},
+static const nfbc_field kind_fields[] = {NFBC_MODEL_KINDS(T_KIND) END};
+static const nfbc_field flexible_joint_fields[] = {
+#define PL_T(name, rule) {#name, (rule) ? 'P' : 'N', (int32_t)(FJ_##name * sizeof(double)), 1},
+    NFBC_FLEXIBLE_JOINT_PARAMS(PL_T) END};
+#undef PL_T
+static const nfbc_field dc_motor_arm_fields[] = {
+#define PL_T(name, rule) {#name, (rule) ? 'P' : 'N', (int32_t)(DC_##name * sizeof(double)), 1},
+    NFBC_DC_MOTOR_ARM_PARAMS(PL_T) END};
+#undef PL_T
 
-/* The table of one layout ("anfis", "model", "step", "state", "scalars", "capacities"), ended by a
- * NULL name, and the size of its struct in *size; for "field", NULL and the size of a table entry;
- * NULL and 0 for another name. */
+/* The table of one layout ("anfis", "model", "step", "state", "scalars", "capacities", "kinds", or
+ * a plant's told parameters "flexible_joint", "dc_motor_arm"), ended by a NULL name, and the size
+ * of its struct in *size (a plant's: its number of parameters); for "field", NULL and the size of
+ * a table entry; NULL and 0 for another name. */
 const nfbc_field *nfbc_layout(const char *which, int32_t *size)
 {
     static const struct { const char *name; const nfbc_field *fields; int32_t size; } all[] = {
         {"anfis", anfis_fields, sizeof(nfbc_anfis)}, {"model", model_fields, sizeof(nfbc_model)},
         {"step", step_fields, sizeof(nfbc_step_consts)}, {"state", state_fields, sizeof(nfbc_state)},
         {"scalars", scalar_fields, C_COUNT * sizeof(double)}, {"capacities", capacities, 0},
+        {"kinds", kind_fields, 0}, {"flexible_joint", flexible_joint_fields, FJ_COUNT},
+        {"dc_motor_arm", dc_motor_arm_fields, DC_COUNT},
         {"field", NULL, sizeof(nfbc_field)}};
     for (size_t i = 0; i < sizeof all / sizeof all[0]; ++i)
         if (strcmp(which, all[i].name) == 0) {
@@ -302,23 +340,148 @@ static double anfis_value(const anfis_t *a, const double *x, const double *theta
     return f;
 }
 
+/* ---- exact plant models (the exact-model baseline) ---------------------------------------------
+ * The last normal-form equation zeta_m' = alpha(zeta) + beta u of a plant told its parameters:
+ * the arithmetic of plant_model/normal_form.py:exact_model (flexible joint) and
+ * plant_model/dc_motor_arm.py:exact_model, operation for operation in the same order (with no
+ * contraction: the same bits). The constants are derived from the told parameters when a
+ * descriptor is viewed (plant_view), the state-dependent part per call (*_law). */
+
+/* the flexible joint's constants (names of exact_model) */
+typedef struct {
+    double k, G, M, c, kr, dr, kr2, c4, J, g2, g3, g4, a12, a21, a11, a22, det, beta;
+} fj_t;
+
+/* the DC-motor arm's constants: K, b, m g l, J_t, R, L and beta */
+typedef struct {
+    double K, b, G, J_t, R, L, beta;
+} dc_t;
+
+/* fj_t of the told parameters p[FJ_COUNT]; 0, or 1 when a derived quantity is not usable (an
+ * inertia, det or beta not finite and non-zero) */
+static int fj_view(const double *p, fj_t *q)
+{
+    double k = p[FJ_k], d = p[FJ_d], r = p[FJ_r];
+    /* M = m_l a^2 + J_l + m_p b^2 + J_p, J_eq = J_m + J_s / r^2 (FlexibleJointParams) */
+    double M = p[FJ_m_l] * pow(p[FJ_a], 2.0) + p[FJ_J_l] + p[FJ_m_p] * pow(p[FJ_b], 2.0)
+               + p[FJ_J_p];
+    double J = p[FJ_J_m] + p[FJ_J_s] / pow(r, 2.0);
+    q->k = k; q->M = M; q->J = J;
+    q->G = (p[FJ_m_l] * p[FJ_a] + p[FJ_m_p] * p[FJ_b]) * p[FJ_g];
+    q->c = p[FJ_c_l] + d;
+    q->kr = k / r; q->dr = d / r; q->kr2 = k / pow(r, 2.0); q->c4 = p[FJ_c_m] + d / pow(r, 2.0);
+    q->g2 = -q->c / M; q->g3 = q->kr / M; q->g4 = q->dr / M;
+    double j3 = -q->kr2 / J, j4 = -q->c4 / J;
+    q->a11 = q->kr; q->a12 = q->dr; q->a21 = q->g4 * j3; q->a22 = q->g3 + q->g4 * j4;
+    q->det = q->a11 * q->a22 - q->a12 * q->a21;
+    q->beta = (q->g2 * (q->dr / M) + q->g3 * 1.0 + q->g4 * j4) / J;
+    return !(M > 0.0 && isfinite(M) && J > 0.0 && isfinite(J) && isfinite(q->G) && isfinite(q->c)
+             && isfinite(q->c4) && isfinite(q->det) && q->det != 0.0 && isfinite(q->beta)
+             && q->beta != 0.0);
+}
+
+static void fj_law(const fj_t *q, const double *zeta, double *fg)
+{
+    const double k = q->k, G = q->G, M = q->M, c = q->c, kr = q->kr, dr = q->dr, kr2 = q->kr2,
+                 c4 = q->c4, J = q->J, g2 = q->g2, g3 = q->g3, g4 = q->g4;
+    double z1 = zeta[0], z2 = zeta[1], z3 = zeta[2], z4 = zeta[3];
+    double s1 = sin(z1), c1 = cos(z1);
+    double g1 = (-k - G * c1) / M;
+    double R1 = M * z3 + k * z1 + G * s1 + c * z2;
+    double R2 = z4 - g1 * z2 - g2 * z3 - g4 * (kr * z1 + dr * z2) / J;
+    double x3 = (R1 * q->a22 - q->a12 * R2) / q->det;
+    double x4 = (q->a11 * R2 - q->a21 * R1) / q->det;
+    double xd2 = (-k * z1 - G * s1 - c * z2 + kr * x3 + dr * x4) / M;
+    double xd4 = (kr * z1 + dr * z2 - kr2 * x3 - c4 * x4) / J;
+    double f2 = g1 * z2 + g2 * xd2 + g3 * x4 + g4 * xd4;
+    double r4 = (kr * z2 + dr * xd2 - kr2 * x4 - c4 * xd4) / J;
+    fg[0] = (G * s1 / M) * z2 * z2 + g1 * xd2 + g2 * f2 + g3 * xd4 + g4 * r4;
+    fg[1] = q->beta;
+}
+
+/* dc_t of the told parameters p[DC_COUNT]; 0, or 1 (J_t or beta not finite and non-zero) */
+static int dc_view(const double *p, dc_t *q)
+{
+    q->K = p[DC_K]; q->b = p[DC_b]; q->R = p[DC_R]; q->L = p[DC_L];
+    q->G = p[DC_m] * p[DC_g] * p[DC_l];
+    q->J_t = p[DC_J] + p[DC_m] * pow(p[DC_l], 2.0);
+    q->beta = q->K / (q->J_t * q->L);
+    return !(q->J_t > 0.0 && isfinite(q->J_t) && isfinite(q->G) && isfinite(q->beta)
+             && q->beta != 0.0);
+}
+
+static void dc_law(const dc_t *q, const double *zeta, double *fg)
+{
+    double th = zeta[0], om = zeta[1], a = zeta[2];
+    double i = (q->J_t * a + q->b * om + q->G * sin(th)) / q->K;
+    fg[0] = (q->K * (-q->R * i - q->K * om) / q->L - q->b * a - q->G * cos(th) * om) / q->J_t;
+    fg[1] = q->beta;
+}
+
+/* Check a kind's told parameters p[n] against its declared rules and derive its constants into
+ * fj or dc. Returns 0; or 1 with *bad the index of the first parameter out of range (not finite,
+ * or not > 0 / >= 0 as declared), or -1 when every parameter is in range but a derived quantity
+ * is not usable, or -2 for an unknown kind or a wrong number of parameters. */
+static int plant_view(int kind, const double *p, int n, fj_t *fj, dc_t *dc, int *bad)
+{
+    static const signed char fj_rule[] = {
+#define RULE(name, rule) rule,
+        NFBC_FLEXIBLE_JOINT_PARAMS(RULE)
+    }, dc_rule[] = {NFBC_DC_MOTOR_ARM_PARAMS(RULE)
+#undef RULE
+    };
+    const signed char *rule = kind == KIND_flexible_joint ? fj_rule
+                              : kind == KIND_dc_motor_arm ? dc_rule : NULL;
+    int count = kind == KIND_flexible_joint ? FJ_COUNT : kind == KIND_dc_motor_arm ? DC_COUNT : -1;
+    *bad = -2;
+    if (rule == NULL || n != count) return 1;
+    for (int i = 0; i < n; ++i)
+        if (!isfinite(p[i]) || (rule[i] ? !(p[i] > 0.0) : !(p[i] >= 0.0))) {
+            *bad = i;
+            return 1;
+        }
+    *bad = -1;
+    if (kind == KIND_flexible_joint ? fj_view(p, fj) : dc_view(p, dc)) return 1;
+    *bad = 0;
+    return 0;
+}
+
 /* The model as the evaluation below reads it */
 typedef struct {
-    int m, n, has_f, has_g;
+    int m, n, has_f, has_g, kind;
     double f_m, g_m, g_lo, g_hi;
     const double *f, *g, *gain, *Jinv;
     anfis_t fnet, gnet;
     int nf, ng;          /* parameters of each network: theta = [f's, g's] */
+    fj_t fj;             /* kind flexible_joint: its constants */
+    dc_t dc;             /* kind dc_motor_arm */
 } model_t;
 
 /* View of a model descriptor after checking it: 2 <= m < MAXN, n = m or m + 1, the networks as
  * anfis_view checks them (reading the m states). Returns 0, or 1 (refused). */
 static int model_view(const nfbc_model *src, model_t *md)
 {
+    static const int order[] = {
+#define KIND_ORDER(name, order) order,
+        NFBC_MODEL_KINDS(KIND_ORDER)
+#undef KIND_ORDER
+    };
     if (src == NULL || src->m < 2 || src->m > MAXN - 1 || src->n < src->m || src->n > src->m + 1
-        || (src->has_f != 0 && src->has_f != 1) || (src->has_g != 0 && src->has_g != 1))
+        || (src->has_f != 0 && src->has_f != 1) || (src->has_g != 0 && src->has_g != 1)
+        || src->kind < 0 || src->kind >= KIND_COUNT
+        || (src->kind != KIND_identified && src->m != order[src->kind]))
         return 1;
     md->m = src->m; md->n = src->n; md->has_f = src->has_f; md->has_g = src->has_g;
+    md->kind = src->kind;
+    if (md->kind != KIND_identified) {
+        int bad;
+        /* the chain of the exact normal form: zeta_i' = zeta_(i+1) (i < m) */
+        for (int i = 0; i < md->m - 1; ++i)
+            if (src->f[i] != 0.0 || src->g[i] != 1.0) return 1;
+        if (src->n_plant < 0 || src->n_plant > MAXPL
+            || plant_view(md->kind, src->plant, src->n_plant, &md->fj, &md->dc, &bad))
+            return 1;
+    }
     md->f_m = src->f_m; md->g_m = src->g_m; md->g_lo = src->g_lo; md->g_hi = src->g_hi;
     md->f = src->f; md->g = src->g; md->gain = src->gain; md->Jinv = src->Jinv;
     md->nf = md->ng = 0;
@@ -349,13 +512,25 @@ static int model_last(const model_t *md, const double *theta, const double *x, d
     return (isnan(fv) || isnan(gv)) ? 1 : 0;
 }
 
+/* The last equation the observer, the identified system and the control law use into fg[2]: the
+ * identified one (model_last), or the exact plant's alpha(x), beta (never undefined: a non-finite
+ * value propagates, as in the numpy path, and is reported where it is detected). */
+static int model_law(const model_t *md, const double *theta, const double *x, double *fg)
+{
+    switch (md->kind) {
+    case KIND_flexible_joint: fj_law(&md->fj, x, fg); return 0;
+    case KIND_dc_motor_arm: dc_law(&md->dc, x, fg); return 0;
+    default: return model_last(md, theta, x, fg);
+    }
+}
+
 /* F_hat(x, u) of the chain model into out[m]; returns 0, or 1 if the networks are undefined */
 static int model_F(const model_t *md, const double *x, double u, const double *theta, double *out)
 {
     int m = md->m;
     double fg[2];
     for (int i = 0; i < m - 1; ++i) out[i] = md->f[i] + md->g[i] * x[i + 1];
-    if (model_last(md, theta, x, fg)) return 1;
+    if (model_law(md, theta, x, fg)) return 1;
     out[m - 1] = fg[0] + fg[1] * u;
     return 0;
 }
@@ -455,8 +630,9 @@ int nfbc_model_advance(const nfbc_model *model, const double *theta, int32_t n_t
     return model_advance(&md, theta, xi, u, T, nsub);
 }
 
-/* f_hat and clipped g_hat of the last equation at x[n_x >= m] into fg[2] (outputs of the
- * controller); returns 0, 1 undefined, 3 refused (as above; fg NaN). */
+/* f_hat and clipped g_hat of the identified last equation at x[n_x >= m] into fg[2] (outputs of
+ * the controller, whatever the model's kind); returns 0, 1 undefined, 3 refused (as above; fg
+ * NaN). */
 int nfbc_model_last(const nfbc_model *model, const double *theta, int32_t n_theta,
                     const double *x, int32_t n_x, double *fg)
 {
@@ -464,6 +640,38 @@ int nfbc_model_last(const nfbc_model *model, const double *theta, int32_t n_thet
     fg[0] = fg[1] = NAN;
     if (model_view(model, &md) || n_theta != md.nf + md.ng || n_x < md.m) return 3;
     return model_last(&md, theta, x, fg);
+}
+
+/* The last equation the observer and the control law use (the identified one, or the exact
+ * plant's alpha, beta) at x[n_x >= m] into fg[2]; returns as nfbc_model_last. */
+int nfbc_model_law(const nfbc_model *model, const double *theta, int32_t n_theta,
+                   const double *x, int32_t n_x, double *fg)
+{
+    model_t md;
+    fg[0] = fg[1] = NAN;
+    if (model_view(model, &md) || n_theta != md.nf + md.ng || n_x < md.m) return 3;
+    return model_law(&md, theta, x, fg);
+}
+
+/* Why a descriptor is refused, for the error message (kernel.py): 0 accepted; 1 its counts or
+ * networks (model_view); 2 its told parameters, *bad the index of the first out of range, or -1
+ * when all are in range but a derived quantity is not usable (an inertia, det, beta), -2 a wrong
+ * kind or number of parameters. */
+int nfbc_model_check(const nfbc_model *model, int32_t *bad)
+{
+    model_t md;
+    fj_t fj;
+    dc_t dc;
+    int b = -2;
+    *bad = -2;
+    if (model != NULL && model->kind > KIND_identified && model->kind < KIND_COUNT) {
+        if (model->n_plant < 0 || model->n_plant > MAXPL
+            || plant_view(model->kind, model->plant, model->n_plant, &fj, &dc, &b)) {
+            *bad = b;
+            return 2;
+        }
+    }
+    return model_view(model, &md) ? 1 : 0;
 }
 
 /* ============================================================================================
@@ -926,9 +1134,16 @@ int nfbc_step(const nfbc_model *model, const nfbc_step_consts *c, const nfbc_sta
         }
     }
     MARK(PR_IDSYS);
-    /* 5-6. reference and control */
-    double fg[2];
+    /* 5-6. reference and control: fg the identified last equation (diagnostics), fl the law's
+     * (the same, or the exact plant's) */
+    double fg[2], fl[2];
     int undefined = model_last(&md, theta, xe, fg);
+    if (md.kind == KIND_identified) {
+        fl[0] = fg[0];
+        fl[1] = fg[1];
+    } else {
+        model_law(&md, theta, xe, fl);
+    }
     double u;
     double Knew[MAXN];
     memcpy(Knew, K, sizeof(double) * nw);
@@ -959,7 +1174,7 @@ int nfbc_step(const nfbc_model *model, const nfbc_step_consts *c, const nfbc_sta
         v[nv - 1] = 1.0;
         matvec(c->form_z, v, m, nv, z);
         matvec(c->form_xd, v, m, nv, xd);
-        double num = dot(c->form_num, v, nv) - fg[0] - sigma_comp;
+        double num = dot(c->form_num, v, nv) - fl[0] - sigma_comp;
         if (c->vsc) {
             const double *wc = c->w_const;
             double phi[MAXN], zm = z[m - 1];
@@ -973,7 +1188,7 @@ int nfbc_step(const nfbc_model *model, const nfbc_step_consts *c, const nfbc_sta
                 if (Knew[j] > c->K_max) Knew[j] = c->K_max;
             }
         }
-        double g = fg[1], gmin = c->g_min;
+        double g = fl[1], gmin = c->g_min;
         if (gmin > 0.0 && fabs(g) < gmin) g = g >= 0 ? gmin : -gmin;
         if (g == 0.0) return STEP_BAIL;
         u = num / g;

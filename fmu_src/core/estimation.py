@@ -85,7 +85,8 @@ class Estimation:
         if km is None:
             obs = self.observers[level]
             km = self.kernels[level] = KernelModel(self.kernel.lib, self.config.structure,
-                                                   self.models[0], obs.gain, obs.jac_inv)
+                                                   self.models[0], obs.gain, obs.jac_inv,
+                                                   exact=self.kernel.exact)
         return km
 
     def _fast_at(self, level: int):

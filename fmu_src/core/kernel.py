@@ -34,6 +34,7 @@ from types import SimpleNamespace
 import numpy as np
 
 from .. import native
+from .errors import ConfigError
 from .structure import Identified
 
 __all__ = ["load", "KernelModel", "FastStep", "compile_kernel", "LayoutError"]
@@ -140,12 +141,25 @@ def _bind(lib):
     if k.scalars != {name: i for i, name in enumerate(SCALARS)} or size_sc != 8 * len(SCALARS):
         raise LayoutError(f"_kernel: the scalars are {k.scalars}, not {SCALARS} (doubles)")
     k.capacity = {f.name.decode(): f.count for f in _table(lib, "capacities")[0]}
+    # the exact plant models: {kind: (id, order)} and each one's told parameters, in order, with
+    # their rules ('P' > 0, 'N' >= 0)
+    k.kinds = {f.name.decode(): (f.offset, f.count) for f in _table(lib, "kinds")[0]}
+    k.plant_params = {}
+    for kind in k.kinds:
+        if kind == "identified":
+            continue
+        fields, n = _table(lib, kind)
+        if [f.offset for f in fields] != [8 * i for i in range(n)] or n > k.capacity["MAXPL"]:
+            raise LayoutError(f"_kernel: the told parameters of {kind!r} are not plant[0..{n})")
+        k.plant_params[kind] = tuple((f.name.decode(), chr(f.kind)) for f in fields)
     P, I32, D = ctypes.c_void_p, ctypes.c_int32, ctypes.c_double
     signatures = {
         # model, theta, n_theta, state, n_state, y_prev, y_now, u, T, nsub, open_loop
         "nfbc_observer_advance": [P, P, I32, P, I32, D, D, D, D, I32, I32],
         "nfbc_model_advance": [P, P, I32, P, I32, D, D, I32],   # model, theta, n, xi, n, u, T, nsub
         "nfbc_model_last": [P, P, I32, P, I32, P],              # model, theta, n, x, n, fg[2]
+        "nfbc_model_law": [P, P, I32, P, I32, P],               # (the same)
+        "nfbc_model_check": [P, P],                             # model, the refused parameter
         "nfbc_clip_eigenvalues": [P, I32, I32, D, D],           # P, its length, n, p_min, p_max
         # model, consts, state, scalars and their count, y, r, profile and its length
         "nfbc_step": [P, P, P, P, I32, D, D, P, I32],
@@ -219,17 +233,30 @@ class KernelModel:
     gains : ndarray, shape (n,)
         Observer gains ``eps^(-1) L`` (and the sigma gain).
     jac_inv : ndarray, shape (m, m)
+    exact : callable, optional
+        The exact-model baseline's plant model (``Controller(config, model=exact)``), declaring
+        ``exact.kernel_plant = (kind, {name: value})``: one of the kernel's plant kinds
+        (``lib.plant_params``, the exact normal forms written in ``_kernel.c``) and its told
+        parameters. The observer, the identified system and the control law then use that
+        plant's last equation instead of the identified one (the identification and the
+        identified f_hat, g_hat are the networks' still); the parameters are told again whenever
+        ``kernel_plant`` is another object (:meth:`sync`). Default: the identified model.
     """
 
-    def __init__(self, lib, structure, model, gains, jac_inv):
+    def __init__(self, lib, structure, model, gains, jac_inv, exact=None):
         m = structure.m
         self.lib = lib
         f, g = structure.f[m - 1], structure.g[m - 1]
         empty = lib.Anfis()
         self.descriptor = lib.Model()
+        self.exact, self._told = exact, None
+        kind = "identified" if exact is None else exact.kernel_plant[0]
+        if kind not in lib.kinds:
+            raise ConfigError(f"exact model of plant {kind!r}: the compiled kernel has "
+                              f"{sorted(lib.plant_params)}")
         _fill(self.descriptor, dict(
             m=m, n=len(gains), has_f=int(model.f_net is not None),
-            has_g=int(model.g_net is not None),
+            has_g=int(model.g_net is not None), kind=lib.kinds[kind][0], n_plant=0, plant=[],
             f_m=0.0 if isinstance(f, Identified) else f.value,
             g_m=0.0 if isinstance(g, Identified) else g.value,
             g_lo=g.lower if isinstance(g, Identified) else -np.inf,
@@ -243,15 +270,79 @@ class KernelModel:
         self._fg = np.zeros(2)
         self.m, self.n = m, len(gains)
         self.n_theta = model.n_params
+        if exact is not None:
+            self.sync()
 
     @staticmethod
-    def applies(lib, structure, models) -> bool:
+    def applies(lib, structure, models, exact=None) -> bool:
         """True for a known chain whose only identified equation is the last one, within the
-        kernel's capacities."""
-        return (structure.is_known_chain() and len(models) == 1 and models[0].i == structure.m
-                and 2 <= structure.m <= lib.capacity["MAXN"] - 1
-                and all(_fits(lib, net) for net in (models[0].f_net, models[0].g_net)
-                        if net is not None))
+        kernel's capacities; with an ``exact`` model, one whose ``kernel_plant`` is a plant kind
+        of the kernel of the structure's order, in normal-form coordinates (``f_i = 0``,
+        ``g_i = 1``, i < m: the chain of its normal form)."""
+        m = structure.m
+        ok = (structure.is_known_chain() and len(models) == 1 and models[0].i == m
+              and 2 <= m <= lib.capacity["MAXN"] - 1
+              and all(_fits(lib, net) for net in (models[0].f_net, models[0].g_net)
+                      if net is not None))
+        if not ok or exact is None:
+            return ok
+        told = getattr(exact, "kernel_plant", None)
+        return (isinstance(told, tuple) and len(told) == 2 and told[0] in lib.plant_params
+                and lib.kinds[told[0]][1] == m
+                and all(structure.f[i].value == 0.0 and structure.g[i].value == 1.0
+                        for i in range(m - 1)))
+
+    def sync(self) -> None:
+        """Tell the descriptor the exact model's parameters if ``exact.kernel_plant`` is another
+        object than the one last told (a told parameter changed)."""
+        told = self.exact.kernel_plant
+        if told is not self._told:
+            self.tell(told)
+
+    def tell(self, told) -> None:
+        """Write ``told = (kind, {name: value})`` into the descriptor, checked by the kernel.
+
+        Raises
+        ------
+        ConfigError
+            Another kind than the descriptor's, missing or unknown names, a value that is not a
+            finite real number or not within its rule (> 0 for an inertia, a stiffness, a gear
+            ratio ..., >= 0 otherwise), or values whose normal form is singular; the descriptor
+            keeps the parameters it had.
+        """
+        kind, values = told
+        params = self.lib.plant_params.get(kind)
+        if params is None or self.lib.kinds[kind][0] != self.descriptor.kind:
+            raise ConfigError(f"exact model: told plant {kind!r} is not the descriptor's")
+        names = [name for name, _ in params]
+        if set(values) != set(names):
+            raise ConfigError(f"exact model of {kind}: told parameters {sorted(values)}, the "
+                              f"kernel's are {names}")
+        for name in names:
+            v = values[name]
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)):
+                raise ConfigError(f"exact model of {kind}: told parameter {name}={v!r}: must be "
+                                  "a real number")
+        d, n = self.descriptor, len(names)
+        before = (d.n_plant, list(d.plant))
+        d.n_plant = n
+        d.plant[:n] = [float(values[name]) for name in names]
+        bad = ctypes.c_int32()
+        rc = self.lib.nfbc_model_check(self.address, ctypes.byref(bad))
+        if rc:
+            d.n_plant, d.plant[:] = before
+            if rc == 2 and bad.value >= 0:
+                name, rule = params[bad.value]
+                raise ConfigError(f"exact model of {kind}: told parameter {name}="
+                                  f"{values[name]!r}: must be finite and "
+                                  f"{'> 0' if rule == 'P' else '>= 0'} (refused by the kernel)")
+            if rc == 2 and bad.value == -1:
+                raise ConfigError(f"exact model of {kind}: told parameters {values!r}: their "
+                                  "normal form is singular (an inertia, the map to the state or "
+                                  "the input gain is zero or not finite)")
+            raise ConfigError(f"exact model of {kind}: descriptor refused by the kernel "
+                              f"(code {rc}, {bad.value})")
+        self._told = told
 
     def _check(self, theta: np.ndarray, x: np.ndarray, n_x: int) -> None:
         """The buffers the kernel reads (theta) and reads or writes (x) have its sizes."""
@@ -272,21 +363,37 @@ class KernelModel:
         """Integrate the observer state ``xe`` in place (``open_loop``: no output injection);
         0 ok, 1 undefined model, 2 non-finite."""
         self._check(theta, xe, self.n)
+        if self.exact is not None:
+            self.sync()
         return self._refused(self.lib.nfbc_observer_advance(
             self.address, theta.ctypes.data, theta.size, xe.ctypes.data, xe.size, y_prev, y_now,
             u, T, nsub, int(open_loop)))
 
     def model_advance(self, theta: np.ndarray, xi: np.ndarray, u: float, T: float, nsub: int) -> int:
         self._check(theta, xi, self.m)
+        if self.exact is not None:
+            self.sync()
         return self._refused(self.lib.nfbc_model_advance(
             self.address, theta.ctypes.data, theta.size, xi.ctypes.data, xi.size, u, T, nsub))
 
     def last(self, theta: np.ndarray, x: np.ndarray) -> tuple[float, float]:
-        """``(f_hat_m(x), g_hat_m(x))`` (g clipped to its bounds)."""
+        """``(f_hat_m(x), g_hat_m(x))`` of the identified model (g clipped to its bounds),
+        whatever the descriptor's kind."""
         x = np.ascontiguousarray(x, dtype=float)      # read only: a copy is as good
         self._check(theta, x[:self.m] if x.ndim == 1 else x, self.m)
         self._refused(self.lib.nfbc_model_last(self.address, theta.ctypes.data, theta.size,
                                                x.ctypes.data, x.size, self._fg.ctypes.data))
+        return float(self._fg[0]), float(self._fg[1])
+
+    def law(self, theta: np.ndarray, x: np.ndarray) -> tuple[float, float]:
+        """The last equation's ``(f_m(x), g_m(x))`` the observer and the control law use: the
+        identified one (as :meth:`last`) or the exact plant's ``(alpha(x), beta)``."""
+        x = np.ascontiguousarray(x, dtype=float)
+        self._check(theta, x[:self.m] if x.ndim == 1 else x, self.m)
+        if self.exact is not None:
+            self.sync()
+        self._refused(self.lib.nfbc_model_law(self.address, theta.ctypes.data, theta.size,
+                                              x.ctypes.data, x.size, self._fg.ctypes.data))
         return float(self._fg[0]), float(self._fg[1])
 
 
@@ -374,6 +481,7 @@ class FastStep:
                                                                dtype=np.int32),
             excitation=self.excitation.ctypes.data if self.excitation.size else None))
         self.km = km
+        self._exact = km.exact            # an exact model: its told parameters synced per step
         self._profile = None
         self._prof_addr, self._n_prof = None, 0
         # The call's arguments, prepared once: the entry point without ctypes argtypes (each
@@ -422,7 +530,7 @@ class FastStep:
             return False
         cap = ctrl.kernel.lib.capacity
         act = ctrl.active[0] if ctrl.active else None
-        return (ctrl.exact is None and bs.analytic
+        return ((ctrl.exact is None or ctrl.kernel.exact is not None) and bs.analytic
                 and bs.const_w is not None and (ctrl.C is not None or not cfg.identify)
                 and len(ctrl.models) == 1 and 1 <= ctrl.models[0].n_params <= cap["MAXP"]
                 and (act is None or 1 <= len(act) <= ctrl.models[0].n_params)
@@ -457,6 +565,8 @@ class FastStep:
         adaptive = self.adaptive is not None and state.phase == 0 and 0 < state.k < self.n_comm
         if adaptive:                           # its errors first (they depend on comm, k, y only)
             self.adaptive(state.comm.copy(), state.k, y)
+        if self._exact is not None and self._exact.kernel_plant is not self.km._told:
+            self.km.sync()
         sc = self.sc
         self._pack(sc, 0, state.k, state.y_prev, state.u, state.id_level, state.id_quiet,
                    state.k_change, state.phase, self._pd)

@@ -65,6 +65,8 @@ class Controller(Commissioning, SensorChecks, Estimation, ChangeRestarts, Contro
         ``model(x_hat, u) -> x_hat'`` replacing the identified model in the observer and
         ``(f_m, g_m)`` in the control law (exact-model baseline); signature
         ``model(x) -> (F_without_u, g_m)`` with ``F_without_u`` shape (m,). Default: identified.
+        A model declaring ``kernel_plant = (kind, told parameters)`` of a plant the compiled
+        kernel has (:class:`.kernel.KernelModel`) runs on the kernel too.
     use_kernel : bool, optional
         Use the compiled kernel (:mod:`.kernel`) for the observer and the identified system when
         the structure allows it and it is available (default); False forces the numpy path.
@@ -139,10 +141,12 @@ class Controller(Commissioning, SensorChecks, Estimation, ChangeRestarts, Contro
                 self.active.append(None)
         self.theta_prior = [mdl.theta0.copy() for mdl in self.models]
         self.kernel = None
-        lib = load_kernel() if use_kernel and model is None else None
-        if lib is not None and KernelModel.applies(lib, s, self.models):
+        lib = load_kernel() if use_kernel else None
+        # an exact model runs on the kernel when it declares a plant kind the kernel has
+        # (kernel_plant, KernelModel.applies), else on the numpy path
+        if lib is not None and KernelModel.applies(lib, s, self.models, model):
             self.kernel = KernelModel(lib, s, self.models[0], self.observer.gain,
-                                      self.observer.jac_inv)
+                                      self.observer.jac_inv, exact=model)
         self._change_detection_setup()
         # repeated samples remembered (to undo a stuck sensor's samples before it was flagged)
         self.n_hist = int(math.ceil(cfg.stuck_time / cfg.T - 1e-9)) + 2
