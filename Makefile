@@ -45,6 +45,7 @@ valgrind: $(STAMP)
 # (fmu_src/fmi2_python.c) runs in a C host: its test compiles host and binary with the same
 # sanitizers (tests/fmu/test_c_host.py::test_sanitizer_build_of_host_and_binary).
 SANITIZE_TESTS := tests/reliability/test_sanitizer.py tests/core/test_kernel.py \
+                  tests/core/test_kernel_exact.py \
                   tests/plant/test_native_plant.py \
                   tests/fmu/test_c_host.py::test_sanitizer_build_of_host_and_binary \
                   tests/reliability/test_parameters_hypothesis.py::test_the_kernel_and_the_numpy_path_take_the_same_step
