@@ -112,6 +112,7 @@ def simulate(scenario: Scenario | str, config: ControllerConfig | str = "default
 
     def exact_now(zeta):
         return exact_factory(plant_now[0])(zeta)
+    exact_now.kernel_plant = exact_factory(p).kernel_plant   # the compiled kernel runs it too
     ctrl = Controller(config, model=exact_now if exact else None, use_kernel=use_kernel)
     state = ctrl.initial_state()
     T = config.T
@@ -142,6 +143,7 @@ def simulate(scenario: Scenario | str, config: ControllerConfig | str = "default
         while ev_idx < len(events) and t >= events[ev_idx][0] - 1e-9:
             p = p.with_(**events[ev_idx][1])
             plant_now[0] = p
+            exact_now.kernel_plant = exact_factory(p).kernel_plant
             ev_idx += 1
         y = x[0] + (scenario.noise_std * rng.standard_normal() if scenario.noise_std else 0.0)
         if scenario.quantization:
