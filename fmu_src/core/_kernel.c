@@ -182,8 +182,8 @@ static const nfbc_field state_fields[] = {
 #undef LAYOUT_T
 static const nfbc_field scalar_fields[] = {NFBC_SCALARS(T_SCALAR) END};
 static const nfbc_field capacities[] = {
-    {"MAXN", 'k', 0, MAXN}, {"MAXR", 'k', 0, MAXR}, {"MAXP", 'k', 0, MAXP},
-    {"MAXPL", 'k', 0, MAXPL}, END};
+    {"MAXN", 'k', 0, MAXN}, {"MAXR", 'k', 0, MAXR}, {"MAXP", 'k', 0, MAXP}, END};
+/* (MAXPL is the model layout's count of plant[]) */
 /* kinds: offset the id, count the order (0: any); a plant's parameters: kind 'P' (> 0) or 'N'
  * (>= 0), offset the byte offset in plant[] */
 #define T_KIND(name, order) {#name, 'm', KIND_##name, order},

@@ -145,11 +145,12 @@ def _bind(lib):
     # their rules ('P' > 0, 'N' >= 0)
     k.kinds = {f.name.decode(): (f.offset, f.count) for f in _table(lib, "kinds")[0]}
     k.plant_params = {}
+    k.max_plant = dict(k.Model._fields_)["plant"]._length_      # MAXPL, from the model's layout
     for kind in k.kinds:
         if kind == "identified":
             continue
         fields, n = _table(lib, kind)
-        if [f.offset for f in fields] != [8 * i for i in range(n)] or n > k.capacity["MAXPL"]:
+        if [f.offset for f in fields] != [8 * i for i in range(n)] or n > k.max_plant:
             raise LayoutError(f"_kernel: the told parameters of {kind!r} are not plant[0..{n})")
         k.plant_params[kind] = tuple((f.name.decode(), chr(f.kind)) for f in fields)
     P, I32, D = ctypes.c_void_p, ctypes.c_int32, ctypes.c_double

@@ -330,7 +330,7 @@ def test_the_kernel_refuses_a_bad_descriptor_before_reading(plant):
             assert refused(), (name, v)
             assert lib.nfbc_model_check(km.address, ctypes.byref(bad)) == 2 and bad.value == i
         d.plant[i] = saved[0][i]
-    for n_plant in (-1, 0, len(params) - 1, len(params) + 1, lib.capacity["MAXPL"] + 1, 2**31 - 1):
+    for n_plant in (-1, 0, len(params) - 1, len(params) + 1, lib.max_plant + 1, 2**31 - 1):
         d.n_plant = n_plant
         assert refused(), n_plant
         assert lib.nfbc_model_check(km.address, ctypes.byref(bad)) == 2 and bad.value == -2
