@@ -12,6 +12,15 @@ first needed, into a per-user cache keyed by the source's hash, or shipped prebu
 numpy path runs: same results to rounding (tests/core/test_kernel.py: 1e-12 rad over the paper
 scenarios).
 
+The exact-model baseline (``Controller(config, model=exact)``, plant_model/exact_fmu.py) runs on
+the kernel too when its model declares ``kernel_plant = (kind, told parameters)`` of a plant whose
+exact normal form ``_kernel.c`` has (the flexible joint, the DC-motor arm: model kinds of the
+descriptor, their told parameters in it, checked against the rules the kernel declares): the same
+observer, identified system and control law as the adaptive controller's step, only the last
+equation differs (tests/core/test_kernel_exact.py). The analytic backstepping of a normal form
+needs only the last equation's value, no gradient of it: the virtual controls' derivatives follow
+the known chain. A model without ``kernel_plant`` runs the numpy path.
+
 Layouts and memory safety: the structs the kernel reads (a network, the model, the step's
 constants, the state's arrays with their lengths, the scalars) are declared once, in ``_kernel.c``,
 whose ``nfbc_layout`` exports each one's fields, offsets and size, and its capacities (MAXN, MAXR,
