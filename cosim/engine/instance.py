@@ -198,17 +198,24 @@ class FmuInstance:
             raise self._failure(function, None, t, exc) from None
 
     def _checked(self, function: str, t: float | None, fn: Callable[..., int], *args: Any) -> None:
-        """One prepared FMI call (:meth:`reader`, :meth:`writer`, :meth:`stepper`): as
-        :meth:`call`, and a returned status above fmi2Warning is a failure too."""
-        self._current = []
+        """One FMI call of :meth:`_fmi_functions` (C arguments): as :meth:`call`, and a returned
+        status above fmi2Warning is a failure too. The prepared calls (:meth:`reader`,
+        :meth:`writer`, :meth:`stepper`) do the same inline."""
+        if self._current:
+            self._current = []
         try:
             status = fn(*args)
-        except FMICallException as exc:
-            raise self._failure(function, exc.status, t) from None
         except Exception as exc:
-            raise self._failure(function, None, t, exc) from None
+            raise self._raised(function, t, exc) from None
         if status > 1:
             raise self._failure(function, status, t)
+
+    def _raised(self, function: str, t: float | None, exc: BaseException) -> RunFailure:
+        """What a prepared call raises when its function raised ``exc`` (FMPy's wrappers raise
+        ``FMICallException`` for a status above fmi2Warning)."""
+        if isinstance(exc, FMICallException):
+            return self._failure(function, exc.status, t)
+        return self._failure(function, None, t, exc)
 
     def _call_message(self) -> str:
         """The most severe (latest among equals) message logged during the failing call, after
@@ -267,15 +274,39 @@ class FmuInstance:
                  "fmi2SetInteger", "fmi2SetBoolean", "fmi2DoStep")
 
     def _fmi_functions(self) -> dict[str, Callable[..., int]] | None:
-        """FMPy's public FMI 2.0 functions of this slave (``FMU2Slave.fmi2GetReal`` ...), or None.
+        """The FMI 2.0 functions of this slave for the prepared calls, or None.
 
-        Each takes the C arguments (arrays made once by the prepared calls), returns the status and
-        raises ``FMICallException`` above fmi2Warning (and logs the call when FMPy's
-        ``fmiCallLogger`` is set). None (then the prepared calls use ``getReal`` ...) when this
-        FMPy has not all of them.
+        Each takes the C arguments (``component``, the arrays made once by the prepared calls,
+        ``ctypes.c_size_t`` counts) and returns the status. They are the FMU library's own
+        functions, called with the FMI 2.0 C signatures (fmi2Functions.h) as ctypes function
+        objects of their own (``dll[name]``: the get/set ones without ``argtypes``, their
+        arguments passed as the C types they are; ``fmi2DoStep`` with its three scalar types):
+        no Python layer between the master and the FMU per call. When FMPy logs FMI calls
+        (``FMU2Slave.fmiCallLogger`` set) they are FMPy's public ``FMU2Slave.fmi2GetReal`` ...
+        instead (which log the call, and raise ``FMICallException`` above fmi2Warning). None
+        (then the prepared calls use ``getReal`` ...) when the library or FMPy has not all of them.
         """
-        functions = {name: getattr(self.slave, name, None) for name in self._PREPARED}
+        import ctypes
+
+        slave = self.slave
+        if getattr(slave, "fmiCallLogger", None) is None and getattr(slave, "dll", None) is not None:
+            try:
+                functions = {name: slave.dll[name] for name in self._PREPARED}
+            except (AttributeError, OSError):
+                return None
+            for name, fn in functions.items():
+                fn.restype = ctypes.c_int
+            functions["fmi2DoStep"].argtypes = (ctypes.c_void_p, ctypes.c_double, ctypes.c_double,
+                                                ctypes.c_int)
+            return functions
+        functions = {name: getattr(slave, name, None) for name in self._PREPARED}
         return None if any(f is None for f in functions.values()) else functions
+
+    def _component(self):
+        """The instance's ``fmi2Component`` as a ``ctypes.c_void_p`` (the C argument)."""
+        import ctypes
+
+        return ctypes.c_void_p(self.slave.component)
 
     def _failure(self, function: str, status: int | None, t: float | None,
                  exc: BaseException | None = None) -> RunFailure:
@@ -289,12 +320,14 @@ class FmuInstance:
     def reader(self, batch: Batch, grouped: bool = False) -> Callable[[float | None], list[Any]]:
         """``t -> self.get(batch, t)``, with the value-reference and value arrays made once.
 
-        Calls FMPy's ``fmi2GetReal`` ... on arrays made once (its ``getReal`` builds both arrays
-        at every call); the values, their types and the failures
-        (:class:`RunFailure` with the FMU's message) are those of :meth:`get`. With ``grouped``
-        the values come in the order of ``batch.grouped_positions`` (no reordering of a batch of
-        several types).
+        Calls the FMU's ``fmi2GetReal`` ... (:meth:`_fmi_functions`) on arrays made once
+        (FMPy's ``getReal`` builds both arrays at every call); the values, their types and the
+        failures (:class:`RunFailure` with the FMU's message) are those of :meth:`get`. With
+        ``grouped`` the values come in the order of ``batch.grouped_positions`` (no reordering of
+        a batch of several types).
         """
+        import ctypes
+
         from fmpy.fmi2 import fmi2Boolean, fmi2Integer, fmi2Real, fmi2ValueReference
 
         functions = self._fmi_functions()
@@ -308,22 +341,38 @@ class FmuInstance:
         for kind, (vrs, pos) in batch.groups.items():
             name = f"fmi2Get{kind}"
             n = len(vrs)
-            calls.append((name, functions[name], (fmi2ValueReference * n)(*vrs), n,
-                          (ctypes_of[kind] * n)(), pos))
-        component = self.slave.component
+            calls.append((name, functions[name], (fmi2ValueReference * n)(*vrs),
+                          ctypes.c_size_t(n), (ctypes_of[kind] * n)()))
+        component = self._component()
+        failed = self._failure
+        raised = self._raised
 
         if len(calls) == 1:  # one type: the values come back in the batch's order
-            name, fn, vr, n, buf, _pos = calls[0]
+            name, fn, vr, n, buf = calls[0]
 
             def read(t):
-                self._checked(name, t, fn, component, vr, n, buf)
+                if self._current:
+                    self._current = []
+                try:
+                    status = fn(component, vr, n, buf)
+                except Exception as exc:
+                    raise raised(name, t, exc) from None
+                if status > 1:
+                    raise failed(name, status, t)
                 return buf[:]
             return read
 
         def read_grouped(t):
             out: list[Any] = []
-            for name, fn, vr, n, buf, _pos in calls:
-                self._checked(name, t, fn, component, vr, n, buf)
+            for name, fn, vr, n, buf in calls:
+                if self._current:
+                    self._current = []
+                try:
+                    status = fn(component, vr, n, buf)
+                except Exception as exc:
+                    raise raised(name, t, exc) from None
+                if status > 1:
+                    raise failed(name, status, t)
                 out += buf
             return out
         if grouped:
@@ -337,6 +386,8 @@ class FmuInstance:
     def writer(self, batch: Batch) -> Callable[[list[Any], float | None], None]:
         """``(values, t) -> self.set(batch, values, t)``, with its arrays made once (as
         :meth:`reader`); values converted as by :meth:`set` (float, int, bool)."""
+        import ctypes
+
         from fmpy.fmi2 import fmi2Boolean, fmi2Integer, fmi2Real, fmi2ValueReference
 
         functions = self._fmi_functions()
@@ -349,22 +400,38 @@ class FmuInstance:
             name = f"fmi2Set{kind}"
             n = len(vrs)
             ctype, convert = types[kind]
-            calls.append((name, functions[name], (fmi2ValueReference * n)(*vrs), n,
-                          (ctype * n)(), pos, convert))
-        component = self.slave.component
+            calls.append((name, functions[name], (fmi2ValueReference * n)(*vrs),
+                          ctypes.c_size_t(n), (ctype * n)(), pos, convert))
+        component = self._component()
+        failed = self._failure
+        raised = self._raised
 
-        if len(calls) == 1 and calls[0][3] == 1:  # one scalar (a connection): no loop
+        if len(calls) == 1 and len(calls[0][5]) == 1:  # one scalar (a connection): no loop
             name, fn, vr, n, buf, (p,), convert = calls[0]
 
             def write_one(values, t):
                 buf[0] = convert(values[p])
-                self._checked(name, t, fn, component, vr, 1, buf)
+                if self._current:
+                    self._current = []
+                try:
+                    status = fn(component, vr, n, buf)
+                except Exception as exc:
+                    raise raised(name, t, exc) from None
+                if status > 1:
+                    raise failed(name, status, t)
             return write_one
 
         def write(values, t):
             for name, fn, vr, n, buf, pos, convert in calls:
                 buf[:] = [convert(values[p]) for p in pos]
-                self._checked(name, t, fn, component, vr, n, buf)
+                if self._current:
+                    self._current = []
+                try:
+                    status = fn(component, vr, n, buf)
+                except Exception as exc:
+                    raise raised(name, t, exc) from None
+                if status > 1:
+                    raise failed(name, status, t)
         return write
 
     def stepper(self, h: float) -> Callable[[float], None]:
@@ -374,10 +441,19 @@ class FmuInstance:
         functions = self._fmi_functions()
         if functions is None:
             return lambda t: self.do_step(t, h)
-        fn, component, h = functions["fmi2DoStep"], self.slave.component, float(h)
+        fn, component, h = functions["fmi2DoStep"], self._component(), float(h)
+        failed = self._failure
+        raised = self._raised
 
         def step(t):
-            self._checked("fmi2DoStep", t, fn, component, t, h, fmi2True)
+            if self._current:
+                self._current = []
+            try:
+                status = fn(component, t, h, fmi2True)
+            except Exception as exc:
+                raise raised("fmi2DoStep", t, exc) from None
+            if status > 1:
+                raise failed("fmi2DoStep", status, t)
         return step
 
     def close(self) -> None:
