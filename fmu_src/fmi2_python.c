@@ -238,7 +238,8 @@ static char *join_path(const char *dir, const char *name)
     X(PyList_Insert) X(PyList_SetSlice) X(PyLong_FromLong) X(PyLong_FromUnsignedLong)             \
     X(PyLong_AsLong) X(PyFloat_FromDouble) X(PyFloat_AsDouble) X(PyBool_FromLong)                 \
     X(PyUnicode_FromString) X(PyUnicode_DecodeFSDefault) X(PyUnicode_AsUTF8AndSize)              \
-    X(PyBytes_FromStringAndSize) X(PyBytes_AsStringAndSize)
+    X(PyBytes_FromStringAndSize) X(PyBytes_AsStringAndSize)                                      \
+    X(PyUnicode_InternFromString) X(PyObject_CallMethodObjArgs)
 
 /* Only to start an interpreter: PyConfig's layout is that of the headers compiled against, so
  * these are used only when the runtime's version is the compiled one. */
@@ -705,6 +706,18 @@ static const struct { const char *name; unsigned allowed; } CALLS[F_COUNT] = {
     [F_GetStringStatus] = {"fmi2GetStringStatus", S_STEP_COMPLETE | S_STEP_FAILED | S_TERMINATED | S_ERROR},
 };
 
+/* The slave methods called in the stepping loop: their names as interned Python strings, made
+ * once per instance (Instance.names), so that a call looks the method up without making its
+ * name, a bound method or an argument tuple. */
+typedef enum { M_DO_STEP, M_GET_REAL, M_GET_INTEGER, M_GET_BOOLEAN, M_GET_STRING, M_SET_REAL,
+               M_SET_INTEGER, M_SET_BOOLEAN, M_SET_STRING, M_COUNT } Method;
+
+static const char *const METHOD_NAMES[M_COUNT] = {
+    [M_DO_STEP] = "do_step", [M_GET_REAL] = "get_real", [M_GET_INTEGER] = "get_integer",
+    [M_GET_BOOLEAN] = "get_boolean", [M_GET_STRING] = "get_string", [M_SET_REAL] = "set_real",
+    [M_SET_INTEGER] = "set_integer", [M_SET_BOOLEAN] = "set_boolean", [M_SET_STRING] = "set_string",
+};
+
 typedef struct {
     uint32_t magic;
     unsigned state;
@@ -720,6 +733,7 @@ typedef struct {
     int wants_to_terminate;           /* fmi2Terminated */
     PyObject *cls, *kwargs, *slave, *queue;
     PyObject *strings;                /* keeps the strings of the last fmi2GetString alive */
+    PyObject *names[M_COUNT];         /* METHOD_NAMES interned (NULL: not made) */
     char *last_error;                 /* last error message the slave logged in this call */
 } Instance;
 
@@ -938,6 +952,33 @@ static fmi2Status slave_call(Instance *c, Call call, const char *method, PyObjec
     return fmi2OK;
 }
 
+/* c->slave.<method>(a[, b]) as slave_call, the name from c->names (the references to `a` and
+ * `b` are stolen; `a` NULL, or `b` NULL when `nargs` is 2, means building them failed). */
+static fmi2Status slave_call_named(Instance *c, Call call, Method method, PyObject *a,
+                                   PyObject *b, int nargs, PyObject **result)
+{
+    PyObject *name = c->names[method];
+    if (!name)                        /* not made (out of memory at instantiation) */
+        return slave_call(c, call, METHOD_NAMES[method], tuple_of(nargs, a, b, NULL), nargs,
+                          result);
+    free(c->last_error);
+    c->last_error = NULL;
+    PyObject *r = NULL;
+    if (a && (nargs < 2 || b))
+        r = nargs < 2 ? py.PyObject_CallMethodObjArgs(c->slave, name, a, NULL)
+                      : py.PyObject_CallMethodObjArgs(c->slave, name, a, b, NULL);
+    decref(a);
+    decref(b);
+    if (!r)
+        return slave_failed(c, call);
+    drain_log(c);
+    if (result)
+        *result = r;
+    else
+        decref(r);
+    return fmi2OK;
+}
+
 /* The slave object: the class called with the instantiation keywords. */
 static PyObject *new_slave(Instance *c)
 {
@@ -955,6 +996,10 @@ static void release_python(Instance *c)
     decref(c->kwargs);
     decref(c->cls);
     c->strings = c->queue = c->slave = c->kwargs = c->cls = NULL;
+    for (int i = 0; i < M_COUNT; i++) {
+        decref(c->names[i]);
+        c->names[i] = NULL;
+    }
 }
 
 static void free_instance(Instance *c)
@@ -1264,6 +1309,11 @@ static int create_slave(Instance *c, int visible, Text *err)
         return 0;
     }
     drain_log(c);
+    for (int i = 0; i < M_COUNT; i++) {   /* a name not made: that call makes it each time */
+        c->names[i] = py.PyUnicode_InternFromString(METHOD_NAMES[i]);
+        if (!c->names[i])
+            py.PyErr_Clear();
+    }
     return 1;
 }
 
@@ -1497,10 +1547,9 @@ fmi2Status fmi2DoStep(fmi2Component component, fmi2Real currentCommunicationPoin
         return fmi2Error;
     PyGILState_STATE gil = py.PyGILState_Ensure();
     PyObject *result = NULL;
-    fmi2Status s = slave_call(c, F_DoStep, "do_step",
-                              tuple_of(2, py.PyFloat_FromDouble(currentCommunicationPoint),
-                                       py.PyFloat_FromDouble(communicationStepSize), NULL),
-                              2, &result);
+    fmi2Status s = slave_call_named(c, F_DoStep, M_DO_STEP,
+                                    py.PyFloat_FromDouble(currentCommunicationPoint),
+                                    py.PyFloat_FromDouble(communicationStepSize), 2, &result);
     if (s == fmi2OK) {
         int done = py.PyObject_IsTrue(result);
         decref(result);
@@ -1533,11 +1582,11 @@ fmi2Status fmi2CancelStep(fmi2Component component)
 
 typedef enum { V_REAL, V_INTEGER, V_BOOLEAN, V_STRING } Kind;
 
-static const struct { Call get, set; const char *getter, *setter; } KINDS[] = {
-    [V_REAL] = {F_GetReal, F_SetReal, "get_real", "set_real"},
-    [V_INTEGER] = {F_GetInteger, F_SetInteger, "get_integer", "set_integer"},
-    [V_BOOLEAN] = {F_GetBoolean, F_SetBoolean, "get_boolean", "set_boolean"},
-    [V_STRING] = {F_GetString, F_SetString, "get_string", "set_string"},
+static const struct { Call get, set; Method getter, setter; } KINDS[] = {
+    [V_REAL] = {F_GetReal, F_SetReal, M_GET_REAL, M_SET_REAL},
+    [V_INTEGER] = {F_GetInteger, F_SetInteger, M_GET_INTEGER, M_SET_INTEGER},
+    [V_BOOLEAN] = {F_GetBoolean, F_SetBoolean, M_GET_BOOLEAN, M_SET_BOOLEAN},
+    [V_STRING] = {F_GetString, F_SetString, M_GET_STRING, M_SET_STRING},
 };
 
 static PyObject *vr_list(const fmi2ValueReference vr[], size_t nvr)
@@ -1578,8 +1627,8 @@ static fmi2Status get_values(fmi2Component component, Kind kind, const fmi2Value
         return fmi2Error;
     PyGILState_STATE gil = py.PyGILState_Ensure();
     PyObject *result = NULL;
-    fmi2Status s = slave_call(c, call, KINDS[kind].getter, tuple_of(1, vr_list(vr, nvr), NULL,
-                                                                  NULL), 1, &result);
+    fmi2Status s = slave_call_named(c, call, KINDS[kind].getter, vr_list(vr, nvr), NULL, 1,
+                                    &result);
     PyObject *strings = NULL;
     if (s == fmi2OK) {
         Py_ssize_t n = py.PySequence_Size(result);
@@ -1676,8 +1725,8 @@ static fmi2Status set_values(fmi2Component component, Kind kind, const fmi2Value
             values = NULL;
         }
     }
-    fmi2Status s = slave_call(c, call, KINDS[kind].setter,
-                              tuple_of(2, vr_list(vr, nvr), values, NULL), 2, NULL);
+    fmi2Status s = slave_call_named(c, call, KINDS[kind].setter, vr_list(vr, nvr), values, 2,
+                                    NULL);
     py.PyGILState_Release(gil);
     return s;
 }
