@@ -55,6 +55,7 @@ from __future__ import annotations
 
 import functools
 import math
+import operator
 from pathlib import Path
 
 from pythonfmu.enums import Fmi2Causality, Fmi2Variability
@@ -262,6 +263,7 @@ class NeuroFuzzyController(SampledSlave, ProjectSlave):
         self._read = None                 # the controller's output reader (of _out_names)
         self._flat_of, self._flat_k, self._flat = None, -1, []   # outputs of one state, cached
         self._out_names: list[str] = []   # Real outputs in registration order
+        self._picks: dict = {}            # get_real: value references -> their gather
         self._params_changed = False      # set by a parameter's setter, cleared once applied
 
         self.real("y", causality=Fmi2Causality.input, unit="rad",
@@ -407,12 +409,23 @@ class NeuroFuzzyController(SampledSlave, ProjectSlave):
         if values is not None:
             # outputs from the gathered list, any other Real (parameters, inputs: libcosim reads
             # every variable after every step) from its getter; on any failure the general path
-            # gives pythonfmu's result or error
+            # gives pythonfmu's result or error. A master reads the same outputs at every step:
+            # the gather of each list of output references asked for is made once (a few kept).
+            key = tuple(vrs)
+            pick = self._picks.get(key)
+            if pick is not None:
+                return pick(values)
             slot = self._out_slot
             try:
-                return [values[slot[vr]] for vr in vrs]
+                index = [slot[vr] for vr in vrs]
             except KeyError:
                 pass
+            else:
+                if len(self._picks) < 16 and len(index) > 1:
+                    gather = operator.itemgetter(*index)
+                    self._picks[key] = pick = lambda flat: list(gather(flat))
+                    return pick(values)
+                return [values[i] for i in index]
             try:
                 getters = (self._access or self._accessors())[0]
                 return [values[slot[vr]] if vr in slot else float(getters[vr]()) for vr in vrs]

@@ -373,7 +373,7 @@ class FmuInstance:
                     raise raised(name, t, exc) from None
                 if status > 1:
                     raise failed(name, status, t)
-                out += buf
+                out += buf[:]             # a slice: a list made in C (iterating the array is slower)
             return out
         if grouped:
             return read_grouped

@@ -11,7 +11,9 @@ Memory: the recorder holds in memory only the columns named in ``keep`` (8 bytes
 other column asked for with :meth:`CsvRecorder.column` is read back from the file (0.6 s per
 column for a 1-h run of 361,000 rows). The run driver keeps the four columns of the summary
 (time, y, y_d, u; :mod:`cosim.engine.run`): 32 bytes per row, 11.6 MB for a 1-h run of 361,000
-rows, instead of reading them back from the file.
+rows, instead of reading them back from the file. They are copied out of each block of rows as it
+is flushed (one copy per column and block, none per row); :meth:`CsvRecorder.column` adds the
+rows not yet flushed.
 
 Row ``k`` holds the sample at ``t_k = t0 + k h``: the values in effect over ``[t_k, t_(k+1))``
 (see :mod:`cosim.engine.fmpy_engine` for which values each algorithm records).
@@ -120,6 +122,7 @@ class CsvRecorder:
         self._last_time: float | None = None
         self._width = 1 + len(self.columns)
         self._pending = array("d")  # rows not yet written (at most flush_every), row-major
+        self._flush_len = self._width * self.flush_every
         self._file = open(self.path, "w", encoding="utf-8", newline="\n")
         self._file.write(",".join(f'"{c}"' for c in names) + "\n")
         self._file.flush()
@@ -156,16 +159,19 @@ class CsvRecorder:
         except TypeError:  # something float() may still read (e.g. a numeric string), or not
             del pending[start:]
             pending.extend([float(t), *map(float, values)])
-        for j, kept in self._kept_items:
-            kept.append(pending[start + j])
         self._n_rows += 1
         self._last_time = pending[start]
-        if len(pending) >= self._width * self.flush_every:
+        if len(pending) >= self._flush_len:
             self.flush()
 
     def flush(self) -> None:
         """Write the rows recorded so far and flush the file."""
         pending, self._pending = self._pending, array("d")
+        if pending and self._kept_items:  # the kept columns take their values block by block
+            block = np.frombuffer(pending, dtype=float).reshape(-1, self._width)
+            for j, kept in self._kept_items:
+                kept.frombytes(block[:, j].tobytes())
+            del block
         if self._file.closed:
             return
         if pending:
@@ -183,7 +189,12 @@ class CsvRecorder:
         Columns not kept in memory are read back from ``result.csv`` (its first ``n_rows`` rows).
         """
         if name in self._kept:
-            return np.array(self._kept[name][1], dtype=float)
+            j, kept = self._kept[name]
+            done = np.array(kept, dtype=float)
+            if not self._pending:
+                return done
+            tail = np.frombuffer(self._pending, dtype=float).reshape(-1, self._width)[:, j].copy()
+            return np.concatenate([done, tail])   # the rows not yet flushed too
         if name != "time" and name not in self.columns:
             return None
         self.flush()
