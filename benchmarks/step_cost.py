@@ -7,7 +7,7 @@ wall time to a shared machine's load; medians of blocks):
 1. the whole step, and each of the master's prepared calls inside the stepping loop (as they run
    there: after the other FMUs' work, caches as the loop leaves them): the plant's recorded values
    read, ``y`` set into the controller, the controller's ``fmi2DoStep``, its recorded values read,
-   the row written, ``u`` set into the plant, the plant's ``fmi2DoStep``;
+   ``u`` set into the plant, the row written, the plant's ``fmi2DoStep``;
 2. each FMI entry alone, repeated at one state, through each layer: the master's prepared call;
    FMPy's public ``FMU2Slave.fmi2GetReal`` ... (the arrays made once); the FMU's C function
    called through ctypes without any Python layer; the slave's Python method alone (no FMI
@@ -73,7 +73,8 @@ def main() -> int:
     ops = step.__closure__[0].cell_contents
     labels = ["plant: read its 6 recorded values", "controller: set y (from that read)",
               "controller: fmi2DoStep", "controller: read its 21 recorded values",
-              "row written (recorder, flushed every 100 rows)", "plant: set u", "plant: fmi2DoStep"]
+              "plant: set u (from that read)", "row written (recorder, flushed every 100 rows)",
+              "plant: fmi2DoStep"]
     if len(ops) != len(labels):
         raise SystemExit(f"unexpected step plan: {len(ops)} calls")
     k = [0]

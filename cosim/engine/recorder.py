@@ -43,7 +43,17 @@ _NUMPY = orjson.OPT_SERIALIZE_NUMPY
 def _finite_rows(a: np.ndarray) -> bytes:
     """CSV lines of the finite 2-D C-contiguous array ``a``, one per row, each ended by a newline."""
     text = orjson.dumps(a, option=_NUMPY)            # b"[[v,v,...],[v,...]]"
-    return text[2:-2].replace(b"],[", b"\n") + b"\n"
+    # each row ends at the next "]" (found with memchr); bytes.replace of "],[" would scan the
+    # text for a pattern holding "," (in every value): 0.9 us per row of 28 against 0.4
+    rows, find, start, last = [], text.find, 2, len(text) - 2
+    while True:
+        end = find(b"]", start)
+        rows.append(text[start:end])
+        if end >= last:
+            break
+        start = end + 3                                  # past "],["
+    rows.append(b"")
+    return b"\n".join(rows)
 
 
 def format_rows(values: array | Sequence[float], width: int) -> str:
