@@ -82,6 +82,7 @@ class FlexibleJointPlant(PlantSlave):
     parameter_names = tuple(_TABLE_1)
     tunable_names = _TUNABLE
     integrate = staticmethod(step)
+    state_outputs = {"y": 0, "x[1]": 0, "x[2]": 1, "x[3]": 2, "x[4]": 3}
 
     description = ("One-link flexible-joint manipulator of Section 5 (Table 1); RK4 with the "
                    "input torque held over each communication step")

@@ -64,6 +64,12 @@ class PlantSlave(ProjectSlave):
     """Base of the plant FMUs: ``x``, ``u``, ``x0``, ``substeps`` and the parameters as attributes."""
 
     _substeps_of: tuple = (None, None, 0)   # (h, substeps, substeps_for(h, substeps)) last used
+    _xs_of = None                           # the state array whose values _xs holds (get_real)
+    _xs: list = []
+    _real_plans: dict | None = None         # get_real: value references -> where each value is
+    # Real outputs that are elements of the state: name -> index in x (their getters read
+    # float(self.x[index])); get_real reads them from one list per state. Empty: no fast path.
+    state_outputs: dict[str, int] = {}
 
     params_type: type
     parameter_names: tuple[str, ...] = ()
@@ -116,8 +122,57 @@ class PlantSlave(ProjectSlave):
         if not all(map(math.isfinite, xs)):
             raise FloatingPointError(f"the plant state became non-finite: {x!r}")
         self.x, self._p = x, p
+        self._xs_of, self._xs = x, xs         # floats: tolist() of a float64 array
         if dirty:
             self._params_dirty = False
+
+    # Fast path of get_real: a master reads the same outputs after every step, most of them the
+    # state's (y = x[1], x[1..n]); their values come from one list per state array (``x`` is
+    # replaced, never changed in place, by a step, an initialisation or a restore), the others
+    # from their getters. Any other reference or a failure: ProjectSlave.get_real.
+    def get_real(self, vrs):
+        plans = self._real_plans
+        if plans is None:
+            plans = self._real_plans = {}
+        key = tuple(vrs)
+        plan = plans.get(key)
+        if plan is None:
+            plan = self._real_plan(key)
+            if len(plans) < 16:
+                plans[key] = plan
+        if plan:
+            try:
+                x = self.x
+                if x is not self._xs_of:
+                    self._xs_of, self._xs = x, [float(v) for v in x.tolist()]
+                xs = self._xs
+                return [xs[j] if g is None else float(g()) for j, g in plan]
+            except Exception:
+                pass
+        return super().get_real(vrs)
+
+    def register_variable(self, var, nested: bool = True):
+        super().register_variable(var, nested=nested)
+        self._real_plans = None
+
+    def _real_plan(self, vrs: tuple) -> list | None:
+        """``[(state index, None) or (None, getter)]`` for the Real references ``vrs``; None if
+        one is not a Real variable of this slave."""
+        outputs = self.state_outputs
+        if not outputs:
+            return None
+        getters = (self._access or self._accessors())[0]
+        index = {vr: outputs[var.name] for vr, var in self.vars.items() if var.name in outputs}
+        n = len(self.x)
+        plan = []
+        for vr in vrs:
+            if vr in index and 0 <= index[vr] < n:
+                plan.append((index[vr], None))
+            elif vr in getters:
+                plan.append((None, getters[vr]))
+            else:
+                return None
+        return plan
 
     def after_restore(self):
         self._p = self._params()

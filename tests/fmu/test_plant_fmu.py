@@ -431,3 +431,39 @@ def test_host_survives_misuse(unzipped, run, tmp_path):
     result = run([sys.executable, str(script)])
     assert result.returncode == 0 and "survived" in result.stdout, \
         (result.returncode, result.stdout[-2000:], result.stderr[-2000:])
+
+
+# ------------------------------------------------------------------------ get_real fast path
+def test_get_real_reads_what_each_getter_reads_after_steps_and_restores():
+    """The slave's get_real (state outputs from one list per state, the others from their
+    getters) gives each variable's getter value, in the order asked, after steps and after a
+    restored state; an unknown reference is still refused."""
+    from pythonfmu.variables import Real
+
+    from fmu_src.fmi.slave import FmuError
+    from plant_model.plant_fmu import FlexibleJointPlant
+
+    s = FlexibleJointPlant(instance_name="p")
+    s.setup_experiment(0.0)
+    s.enter_initialization_mode()
+    s.exit_initialization_mode()
+    reals = [vr for vr, v in s.vars.items() if isinstance(v, Real)]
+    asked = [reals[::-1], reals[:3], [reals[1], reals[1]]]
+
+    def expected(vrs):
+        return [float(s.vars[vr].getter()) for vr in vrs]
+    for vrs in asked:
+        assert s.get_real(vrs) == expected(vrs)
+    saved = None
+    for k, u in enumerate(inputs(5)):
+        s.set_real([next(vr for vr in reals if s.vars[vr].name == "u")], [float(u)])
+        assert s.do_step(k * T, T)
+        if k == 2:
+            saved = s._get_fmu_state()
+        for vrs in asked:
+            assert s.get_real(vrs) == expected(vrs)
+    before = s.get_real(reals)
+    s._set_fmu_state(saved)
+    assert s.get_real(reals) == expected(reals) != before
+    with pytest.raises(FmuError, match="unknown value reference"):
+        s.get_real([max(reals) + 1000])
