@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import json
 import math
+import struct
 from array import array
 from pathlib import Path
 from typing import Any, Iterable, Sequence
@@ -131,8 +132,11 @@ class CsvRecorder:
         self._n_rows = 0
         self._last_time: float | None = None
         self._width = 1 + len(self.columns)
-        self._pending = array("d")  # rows not yet written (at most flush_every), row-major
-        self._flush_len = self._width * self.flush_every
+        # rows not yet written (at most flush_every), row-major native doubles, packed by one
+        # struct call per row (0.5 us for 28 values; array.extend converts each value: 2.5 us)
+        self._row = struct.Struct(f"={self._width}d")
+        self._block = bytearray(self._row.size * min(self.flush_every, 1024))
+        self._pending_rows = 0
         self._file = open(self.path, "w", encoding="utf-8", newline="\n")
         self._file.write(",".join(f'"{c}"' for c in names) + "\n")
         self._file.flush()
@@ -161,32 +165,39 @@ class CsvRecorder:
         if len(values) != self._n_values:
             raise ValueError(f"row at t = {t} has {len(values)} values for "
                              f"{len(self.columns)} columns")
-        pending = self._pending
-        start = len(pending)
-        try:  # numbers go straight into the array (converted as float() would)
-            pending.append(float(t))
-            pending.extend(values)
-        except TypeError:  # something float() may still read (e.g. a numeric string), or not
-            del pending[start:]
-            pending.extend([float(t), *map(float, values)])
+        k = self._pending_rows
+        size = self._row.size
+        if (k + 1) * size > len(self._block):   # more than 1024 rows between flushes
+            self._block.extend(bytes(len(self._block)))
+        try:  # numbers are packed as they are (converted as float() would)
+            self._row.pack_into(self._block, k * size, t, *values)
+        except (struct.error, TypeError):  # something float() may still read, or not
+            self._row.pack_into(self._block, k * size, float(t), *map(float, values))
+        self._pending_rows = k + 1
         self._n_rows += 1
-        self._last_time = pending[start]
-        if len(pending) >= self._flush_len:
+        self._last_time = float(t)
+        if k + 1 >= self.flush_every:
             self.flush()
+
+    def _pending(self) -> np.ndarray:
+        """The rows not yet written, shape (rows, width): a view of the block (short-lived, so
+        that the block may grow)."""
+        return np.frombuffer(self._block, dtype=float,
+                             count=self._pending_rows * self._width).reshape(-1, self._width)
 
     def flush(self) -> None:
         """Write the rows recorded so far and flush the file."""
-        pending, self._pending = self._pending, array("d")
-        if pending and self._kept_items:  # the kept columns take their values block by block
-            block = np.frombuffer(pending, dtype=float).reshape(-1, self._width)
-            for j, kept in self._kept_items:
+        if self._pending_rows:
+            block = self._pending()
+            self._pending_rows = 0
+            for j, kept in self._kept_items:   # the kept columns take their values per block
                 kept.frombytes(block[:, j].tobytes())
+            text = format_rows(block.ravel(), self._width) if not self._file.closed else ""
             del block
-        if self._file.closed:
-            return
-        if pending:
-            self._file.write(format_rows(pending, self._width))
-        self._file.flush()
+            if text:
+                self._file.write(text)
+        if not self._file.closed:
+            self._file.flush()
 
     def close(self) -> None:
         if not self._file.closed:
@@ -201,9 +212,9 @@ class CsvRecorder:
         if name in self._kept:
             j, kept = self._kept[name]
             done = np.array(kept, dtype=float)
-            if not self._pending:
+            if not self._pending_rows:
                 return done
-            tail = np.frombuffer(self._pending, dtype=float).reshape(-1, self._width)[:, j].copy()
+            tail = self._pending()[:, j].copy()
             return np.concatenate([done, tail])   # the rows not yet flushed too
         if name != "time" and name not in self.columns:
             return None
