@@ -51,6 +51,7 @@ def library() -> ctypes.CDLL | None:
 
 
 _INT_MAX = 2**31 - 1
+_F64 = np.dtype(np.float64)
 
 
 class CompiledStep:
@@ -78,6 +79,8 @@ class CompiledStep:
         self._state = ctypes.c_double * n_state
         self._last: tuple = (None, None, 0)   # (parameters, their ctypes coefficients, count)
         self._fn = None                     # the entry point, without argtypes (see __call__)
+        self._shape = (n_state,)
+        self._h: tuple = (None, None)         # (h, ctypes.c_double(h)) last used
 
     def _entry(self, lib: ctypes.CDLL):
         # A function object of its own, without argtypes: ctypes converts each argument in C
@@ -95,9 +98,10 @@ class CompiledStep:
         # the reference's checks, in its order, with plain floats for the state
         if not (h > 0.0 and math.isfinite(h)):
             raise ValueError(f"step size h={h!r}: must be finite and > 0")
-        if type(x) is not np.ndarray or x.dtype != np.float64 or not x.flags.c_contiguous:
+        # (a float64 dtype that is not numpy's own descriptor object takes the conversion too)
+        if type(x) is not np.ndarray or x.dtype is not _F64 or not x.flags.c_contiguous:
             x = np.ascontiguousarray(x, dtype=float)
-        if x.shape != (self.n_state,):   # what the reference refuses when it unpacks the state
+        if x.shape != self._shape:       # what the reference refuses when it unpacks the state
             return self.reference(x, u, h, p, substeps)
         if not (all(map(math.isfinite, x.tolist())) and math.isfinite(u)):
             raise ValueError(f"plant state {x!r} or input u={u!r} is not finite")
@@ -107,7 +111,9 @@ class CompiledStep:
             last = self._last = (p, (ctypes.c_double * len(values))(*values), len(values))
         state = self._state.from_buffer_copy(x)
         fn = self._fn or self._entry(lib)
-        if fn(last[1], last[2], state, self.n_state, ctypes.c_double(u), ctypes.c_double(h),
-              substeps):
+        step = self._h
+        if step[0] != h:                 # one c_double per step size (never changed in place)
+            step = self._h = (h, ctypes.c_double(h))
+        if fn(last[1], last[2], state, self.n_state, ctypes.c_double(u), step[1], substeps):
             return self.reference(x, u, h, p, substeps)   # refused (never for these sizes)
         return np.frombuffer(state)      # the new state, in the buffer the step wrote

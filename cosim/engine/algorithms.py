@@ -216,8 +216,15 @@ def gauss_seidel_step(fmus: dict[str, FmuInstance], w: Wiring, order: list[str],
     gather = operator.itemgetter(*pick) if len(pick) > 1 else (lambda seq: (seq[pick[0]],))
     chain = itertools.chain.from_iterable
 
-    def row(t):
-        write_row(t, gather(parts[0] if len(parts) == 1 else list(chain(parts))))
+    if len(parts) == 1:
+        def row(t):
+            write_row(t, gather(parts[0]))
+    elif len(parts) == 2:               # two instances recorded (a plant and its controller)
+        def row(t):
+            write_row(t, gather(parts[0] + parts[1]))
+    else:
+        def row(t):
+            write_row(t, gather(list(chain(parts))))
 
     if not w.rec:
         ops.append(lambda t: write_row(t, []))
