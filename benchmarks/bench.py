@@ -16,6 +16,8 @@ Prints, in one run on one machine, medians over repeated runs of:
    recording only y and u against the first (like for like both ways).
 
 and writes them to ``benchmarks/results.json``. Not a test: figures depend on the machine and its load.
+The co-simulations (4, 5) are given in wall time and in CPU time (user + sys of the process, less
+sensitive to a shared machine's load), with the 1-min load average at the start and the end.
 
     .venv/bin/python benchmarks/bench.py [--repeat N] [--cosim-repeat N] [--quick]
 """
@@ -210,15 +212,15 @@ def cosim_wall(scenario: str, root: Path, engine: str, fmus: dict | None = None)
     from cosim.scenarios.binding import bind
     from cosim.scenarios.schema import load_scenario
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     sc = load_scenario(scenario, root=root)
     algorithm = "jacobi" if engine == "libcosim" else None
     plan = bind(sc, algorithm) if algorithm else bind(sc)
     with tempfile.TemporaryDirectory() as d:
         outcome, summary = run(plan, Path(d), engine=engine)
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     simulated = sc.stop_time - sc.start_time
-    return {"wall_s": wall, "steps": sc.n_steps, "simulated_s": simulated,
+    return {"wall_s": wall, "cpu_s": cpu, "steps": sc.n_steps, "simulated_s": simulated,
             "real_time_factor": simulated / wall, "status": outcome.status}
 
 
@@ -241,14 +243,19 @@ def cosim_fresh_process(scenario: str, root: Path) -> dict:
     scipy, FMPy), FMU loading, the run and its result files, as a user's one-off run costs."""
     import subprocess
 
+    import resource
+
     with tempfile.TemporaryDirectory() as d:
         file = _scenario_copy(scenario, root, Path(d) / f"{scenario}.toml")
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
         t0 = time.perf_counter()
         proc = subprocess.run([sys.executable, "-m", "cosim.cli", "run", str(file), "--out",
                                str(Path(d) / "run"), "--quiet", "--no-figures"], cwd=ROOT,
                               capture_output=True, text=True)
         wall = time.perf_counter() - t0
-    return {"wall_s": wall, "status": "ok" if proc.returncode == 0 else
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return {"wall_s": wall, "cpu_s": cpu, "status": "ok" if proc.returncode == 0 else
             f"failed: {proc.stderr.strip().splitlines()[-1:] or proc.returncode}"}
 
 
@@ -263,6 +270,7 @@ def main(argv=None) -> int:
 
     res = {"machine": {"python": platform.python_version(), "cpus": os.cpu_count(),
                        "load_avg_1min": os.getloadavg()[0]}}
+    print(f"load average (1 min) {os.getloadavg()[0]:.2f}")
     print("1. controller core step (median)")
     for use_kernel in (True, False):
         r = core_step(args.repeat, use_kernel)
@@ -315,19 +323,23 @@ def main(argv=None) -> int:
         for key, rs in runs.items():
             walls = [r["wall_s"] for r in rs]
             res[key] = {**rs[0], "wall_s": statistics.median(walls), "wall_s_runs": walls,
+                        "cpu_s": statistics.median(r["cpu_s"] for r in rs),
                         "wall_s_first_in_process": cold[key],
                         "real_time_factor": rs[0]["simulated_s"] / statistics.median(walls),
                         "status": ",".join(sorted({r["status"] for r in rs}))}
 
         def ratio(num: str, den: str) -> dict:
             per = [a["wall_s"] / b["wall_s"] for a, b in zip(runs[num], runs[den])]
-            return {"median": statistics.median(per), "min": min(per), "max": max(per)}
+            cpu = [a["cpu_s"] / b["cpu_s"] for a, b in zip(runs[num], runs[den])]
+            return {"median": statistics.median(per), "min": min(per), "max": max(per),
+                    "cpu_median": statistics.median(cpu)}
 
         print(f"4. paper-100s from the two FMUs, wall including loading (median of "
               f"{args.cosim_repeat} runs)")
         r = res["cosim_fmpy"]
         print(f"   fmpy    : {r['wall_s']:6.2f} s for {r['steps']} steps ({r['simulated_s']:.0f} s "
-              f"simulated): x{r['real_time_factor']:.1f} real time, {r['status']} "
+              f"simulated): x{r['real_time_factor']:.1f} real time, CPU {r['cpu_s']:.2f} s, "
+              f"{r['status']} "
               f"(runs {min(r['wall_s_runs']):.2f}-{max(r['wall_s_runs']):.2f} s; the first in this "
               f"process, unpacking the FMUs and importing their code: {r['wall_s_first_in_process']:.2f} s)")
         if not args.quick:
@@ -336,7 +348,8 @@ def main(argv=None) -> int:
                   f"({r['simulated_s']:.0f} s simulated): x{r['real_time_factor']:.1f} real time, "
                   f"{r['status']}")
         r = res["cosim_fmpy_fresh_process"] = cosim_fresh_process("paper-100s", root)
-        print(f"   fmpy, a new process (`nfbc run`, imports included): {r['wall_s']:6.2f} s, {r['status']}")
+        print(f"   fmpy, a new process (`nfbc run`, imports included): {r['wall_s']:6.2f} s "
+              f"(CPU {r['cpu_s']:.2f} s), {r['status']}")
         print("5. the same number of steps on two pass-through FMUs (FMPy; ratios within each "
               "repetition: median, min-max)")
         for key, what, num, den in (
@@ -347,8 +360,9 @@ def main(argv=None) -> int:
                 ("ratio_cosim_recording_y_u_to_passthrough", "paper-100s recording only plant.y and "
                  "controller.u / the y-u floor", "cosim_fmpy_recording_y_u", "cosim_passthrough")):
             q = res[key] = ratio(num, den)
-            print(f"   {what}: {q['median']:.2f} ({q['min']:.2f}-{q['max']:.2f}); floor "
-                  f"{res[den]['wall_s']:.2f} s")
+            print(f"   {what}: {q['median']:.2f} ({q['min']:.2f}-{q['max']:.2f}); in CPU time "
+                  f"{q['cpu_median']:.2f}; floor {res[den]['wall_s']:.2f} s (CPU "
+                  f"{res[den]['cpu_s']:.2f} s)")
         if not args.quick:       # libcosim's own floor: its stepping of two pythonfmu FMUs
             r = res["cosim_passthrough_libcosim"] = cosim_wall(cases["cosim_passthrough"], root,
                                                                "libcosim")
@@ -356,6 +370,8 @@ def main(argv=None) -> int:
                 res["cosim_libcosim"]["wall_s"] / r["wall_s"]
             print(f"   libcosim: {r['wall_s']:6.2f} s for the y/u floor; ratio paper-100s / floor "
                   f"= {q:.2f}")
+    res["machine"]["load_avg_1min_end"] = os.getloadavg()[0]
+    print(f"load average (1 min) at the end {os.getloadavg()[0]:.2f}")
     out = HERE / "results.json"
     out.write_text(json.dumps(res, indent=2) + "\n")
     print(f"written {out}")
