@@ -197,19 +197,6 @@ class FmuInstance:
         except Exception as exc:
             raise self._failure(function, None, t, exc) from None
 
-    def _checked(self, function: str, t: float | None, fn: Callable[..., int], *args: Any) -> None:
-        """One FMI call of :meth:`_fmi_functions` (C arguments): as :meth:`call`, and a returned
-        status above fmi2Warning is a failure too. The prepared calls (:meth:`reader`,
-        :meth:`writer`, :meth:`stepper`) do the same inline."""
-        if self._current:
-            self._current = []
-        try:
-            status = fn(*args)
-        except Exception as exc:
-            raise self._raised(function, t, exc) from None
-        if status > 1:
-            raise self._failure(function, status, t)
-
     def _raised(self, function: str, t: float | None, exc: BaseException) -> RunFailure:
         """What a prepared call raises when its function raised ``exc`` (FMPy's wrappers raise
         ``FMICallException`` for a status above fmi2Warning)."""
