@@ -62,6 +62,9 @@ class SampleClock:
         if not math.isfinite(t0):
             raise ValueError(f"start time {t0!r}: must be finite")
         self.T, self.t0 = float(T), float(t0)
+        # the step size whose step from a sample instant, with every earlier instant taken, ends
+        # on the next one (the plan of nearly every step): its plan is computed once
+        self._h_one_period: float | None = None
 
     def instant(self, j: int) -> float:
         """The master's time of sample ``j``."""
@@ -80,10 +83,12 @@ class SampleClock:
         ValueError
             The step is refused; the message names ``T``, ``h`` and what would work.
         """
+        j, f = pos
+        if h == self._h_one_period and f == 0.0 and j == k:   # as computed below, for this h
+            return _PLAIN[True], (j + 1, 0.0)
         T = self.T
         if not (math.isfinite(h) and h > 0):
             raise ValueError(f"communication step h={h!r}: must be finite and > 0")
-        j, f = pos
         on = f <= REL_TOL
         first = j if on else j + 1             # first instant at or after the step's start
         take = on and j >= k
@@ -94,6 +99,8 @@ class SampleClock:
         beyond = end - (nxt - j)               # periods past the next instant
         if beyond <= tol:
             new = (nxt, 0.0) if beyond >= -tol else (j, end)
+            if f == 0.0 and j == k and new == (j + 1, 0.0):   # depends on h (and T) alone
+                self._h_one_period = h
             return (StepPlan(bridge, take, 0) if bridge else _PLAIN[take]), new
         whole = round(end)
         if abs(end - whole) <= tol:

@@ -297,19 +297,26 @@ class ProjectSlave(Fmi2Slave):
         self._failure = None
 
     def do_step(self, current_time: float, step_size: float) -> bool:
-        if self._failure is not None:
-            self.log(f"fmi2DoStep(t={current_time!r}) refused: {self._failure}", Fmi2Status.error)
-            return False
-        if not self._initialized:
-            self.log("fmi2DoStep called before fmi2ExitInitializationMode", Fmi2Status.error)
-            return False
-        if self._terminated:
-            self.log(f"fmi2DoStep(t={current_time!r}) called after fmi2Terminate", Fmi2Status.error)
-            return False
-        if not (math.isfinite(current_time) and math.isfinite(step_size) and step_size > 0.0):
-            self.log(f"fmi2DoStep(t={current_time!r}, h={step_size!r}): h must be finite and > 0",
-                     Fmi2Status.error)
-            return False
+        # the usual step passes one test (NaN fails both comparisons of step_size); the checks
+        # below say why a step is refused
+        if not (self._failure is None and self._initialized and not self._terminated
+                and 0.0 < step_size < math.inf and math.isfinite(current_time)):
+            if self._failure is not None:
+                self.log(f"fmi2DoStep(t={current_time!r}) refused: {self._failure}",
+                         Fmi2Status.error)
+                return False
+            if not self._initialized:
+                self.log("fmi2DoStep called before fmi2ExitInitializationMode", Fmi2Status.error)
+                return False
+            if self._terminated:
+                self.log(f"fmi2DoStep(t={current_time!r}) called after fmi2Terminate",
+                         Fmi2Status.error)
+                return False
+            if not (math.isfinite(current_time) and math.isfinite(step_size)
+                    and step_size > 0.0):
+                self.log(f"fmi2DoStep(t={current_time!r}, h={step_size!r}): h must be finite "
+                         f"and > 0", Fmi2Status.error)
+                return False
         try:
             self.advance(current_time, step_size)
         except Exception as exc:
