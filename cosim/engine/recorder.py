@@ -11,7 +11,9 @@ Memory: the recorder holds in memory only the columns named in ``keep`` (8 bytes
 other column asked for with :meth:`CsvRecorder.column` is read back from the file (0.6 s per
 column for a 1-h run of 361,000 rows). The run driver keeps the four columns of the summary
 (time, y, y_d, u; :mod:`cosim.engine.run`): 32 bytes per row, 11.6 MB for a 1-h run of 361,000
-rows, instead of reading them back from the file.
+rows, instead of reading them back from the file. They are copied out of each block of rows as it
+is flushed (one copy per column and block, none per row); :meth:`CsvRecorder.column` adds the
+rows not yet flushed.
 
 Row ``k`` holds the sample at ``t_k = t0 + k h``: the values in effect over ``[t_k, t_(k+1))``
 (see :mod:`cosim.engine.fmpy_engine` for which values each algorithm records).
@@ -26,6 +28,7 @@ from __future__ import annotations
 
 import json
 import math
+import struct
 from array import array
 from pathlib import Path
 from typing import Any, Iterable, Sequence
@@ -41,7 +44,17 @@ _NUMPY = orjson.OPT_SERIALIZE_NUMPY
 def _finite_rows(a: np.ndarray) -> bytes:
     """CSV lines of the finite 2-D C-contiguous array ``a``, one per row, each ended by a newline."""
     text = orjson.dumps(a, option=_NUMPY)            # b"[[v,v,...],[v,...]]"
-    return text[2:-2].replace(b"],[", b"\n") + b"\n"
+    # each row ends at the next "]" (found with memchr); bytes.replace of "],[" would scan the
+    # text for a pattern holding "," (in every value): 0.9 us per row of 28 against 0.4
+    rows, find, start, last = [], text.find, 2, len(text) - 2
+    while True:
+        end = find(b"]", start)
+        rows.append(text[start:end])
+        if end >= last:
+            break
+        start = end + 3                                  # past "],["
+    rows.append(b"")
+    return b"\n".join(rows)
 
 
 def format_rows(values: array | Sequence[float], width: int) -> str:
@@ -119,7 +132,11 @@ class CsvRecorder:
         self._n_rows = 0
         self._last_time: float | None = None
         self._width = 1 + len(self.columns)
-        self._pending = array("d")  # rows not yet written (at most flush_every), row-major
+        # rows not yet written (at most flush_every), row-major native doubles, packed by one
+        # struct call per row (0.5 us for 28 values; array.extend converts each value: 2.5 us)
+        self._row = struct.Struct(f"={self._width}d")
+        self._block = bytearray(self._row.size * min(self.flush_every, 1024))
+        self._pending_rows = 0
         self._file = open(self.path, "w", encoding="utf-8", newline="\n")
         self._file.write(",".join(f'"{c}"' for c in names) + "\n")
         self._file.flush()
@@ -148,29 +165,39 @@ class CsvRecorder:
         if len(values) != self._n_values:
             raise ValueError(f"row at t = {t} has {len(values)} values for "
                              f"{len(self.columns)} columns")
-        pending = self._pending
-        start = len(pending)
-        try:  # numbers go straight into the array (converted as float() would)
-            pending.append(float(t))
-            pending.extend(values)
-        except TypeError:  # something float() may still read (e.g. a numeric string), or not
-            del pending[start:]
-            pending.extend([float(t), *map(float, values)])
-        for j, kept in self._kept_items:
-            kept.append(pending[start + j])
+        k = self._pending_rows
+        size = self._row.size
+        if (k + 1) * size > len(self._block):   # more than 1024 rows between flushes
+            self._block.extend(bytes(len(self._block)))
+        try:  # numbers are packed as they are (converted as float() would)
+            self._row.pack_into(self._block, k * size, t, *values)
+        except (struct.error, TypeError):  # something float() may still read, or not
+            self._row.pack_into(self._block, k * size, float(t), *map(float, values))
+        self._pending_rows = k + 1
         self._n_rows += 1
-        self._last_time = pending[start]
-        if len(pending) >= self._width * self.flush_every:
+        self._last_time = float(t)
+        if k + 1 >= self.flush_every:
             self.flush()
+
+    def _pending(self) -> np.ndarray:
+        """The rows not yet written, shape (rows, width): a view of the block (short-lived, so
+        that the block may grow)."""
+        return np.frombuffer(self._block, dtype=float,
+                             count=self._pending_rows * self._width).reshape(-1, self._width)
 
     def flush(self) -> None:
         """Write the rows recorded so far and flush the file."""
-        pending, self._pending = self._pending, array("d")
-        if self._file.closed:
-            return
-        if pending:
-            self._file.write(format_rows(pending, self._width))
-        self._file.flush()
+        if self._pending_rows:
+            block = self._pending()
+            self._pending_rows = 0
+            for j, kept in self._kept_items:   # the kept columns take their values per block
+                kept.frombytes(block[:, j].tobytes())
+            text = format_rows(block.ravel(), self._width) if not self._file.closed else ""
+            del block
+            if text:
+                self._file.write(text)
+        if not self._file.closed:
+            self._file.flush()
 
     def close(self) -> None:
         if not self._file.closed:
@@ -183,7 +210,12 @@ class CsvRecorder:
         Columns not kept in memory are read back from ``result.csv`` (its first ``n_rows`` rows).
         """
         if name in self._kept:
-            return np.array(self._kept[name][1], dtype=float)
+            j, kept = self._kept[name]
+            done = np.array(kept, dtype=float)
+            if not self._pending_rows:
+                return done
+            tail = self._pending()[:, j].copy()
+            return np.concatenate([done, tail])   # the rows not yet flushed too
         if name != "time" and name not in self.columns:
             return None
         self.flush()
