@@ -106,8 +106,15 @@ def test_long_python_and_c_modules_are_listed_with_their_first_doc_line(tmp_path
         ("fmu_src/big.c", 31, "The C part."), ("cosim/big.py", 21, "One concern: why it is long.")]
 
 
-def test_the_project_has_no_import_cycle_and_imports_one_way():
-    modules, edges = arch.import_edges(ROOT)
+@pytest.fixture(scope="module")
+def project_edges():
+    """``arch.import_edges(ROOT)``, read once for the tests of the project's own tree (each test
+    only reads it)."""
+    return arch.import_edges(ROOT)
+
+
+def test_the_project_has_no_import_cycle_and_imports_one_way(project_edges):
+    modules, edges = project_edges
     assert len(modules) > 30                       # the checker reads the real packages
     assert arch.module_cycles(edges) == []
     assert arch.package_cycles(edges) == []
@@ -127,8 +134,8 @@ INNER_LAYERS = [
 
 
 @pytest.mark.parametrize("source,forbidden,why", INNER_LAYERS, ids=[r[0] for r in INNER_LAYERS])
-def test_the_inner_layers_point_one_way(source, forbidden, why):
-    _, edges = arch.import_edges(ROOT)
+def test_the_inner_layers_point_one_way(project_edges, source, forbidden, why):
+    _, edges = project_edges
     mine = [e for e in edges if e.source == source or e.source.startswith(source + ".")]
     assert mine, f"no import read from {source}: the rule checks nothing"
     back = [f"{e.path}:{e.line} {e.source} -> {e.target}" for e in mine
