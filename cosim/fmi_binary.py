@@ -26,6 +26,7 @@ interpreter's own ``Python.h`` and the FMI 2.0 headers that FMPy ships, and link
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shlex
@@ -38,6 +39,8 @@ from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 
 from packaging.requirements import Requirement
+
+from fmu_src.native import compile_once
 
 REPO = Path(__file__).resolve().parents[1]
 SOURCE = REPO / "fmu_src" / "fmi2_python.c"
@@ -174,10 +177,14 @@ def compile_binary(out: str | os.PathLike, interp: Interpreter | None = None,
     out.parent.mkdir(parents=True, exist_ok=True)
     sanitized = any(f.startswith("-fsanitize") for f in extra_flags)
     cc = os.environ.get("CC") or "cc"
-    cmd = [cc, *CFLAGS, *extra_flags, *(() if sanitized else ("-Wl,-z,defs",)),
-           f"-I{include}", f"-I{_fmi_headers()}", "-o", str(out), str(SOURCE), "-ldl", "-lpthread"]
+    flags = [*CFLAGS, *extra_flags, *(() if sanitized else ("-Wl,-z,defs",)),
+             f"-I{include}", f"-I{_fmi_headers()}"]
+    # compiled once per process for these flags, source and compiler (fmu_src.native)
+    key = ("fmi2 binary", tuple(flags), hashlib.sha256(SOURCE.read_bytes()).hexdigest())
     try:
-        subprocess.run(cmd, check=True, capture_output=True, text=True)
+        compile_once(out, cc, key, lambda tmp: subprocess.run(
+            [cc, *flags, "-o", str(tmp), str(SOURCE), "-ldl", "-lpthread"],
+            check=True, capture_output=True, text=True))
     except OSError as exc:
         raise BinaryError(f"no C compiler ({cc}): {exc}") from None
     except subprocess.CalledProcessError as exc:

@@ -23,6 +23,10 @@ compiler, the Python reference runs.
 load. The flags forbid floating-point contraction and fast-math, so that C code written with the
 same operation order as its Python reference gives bit-identical results.
 
+Compilations are remembered for the life of the process (:func:`compile_once`): a library of the
+same source, flags and compiler is written again from memory instead of compiled again (``nfbc
+build`` of several FMUs that ship the same kernel, plant steps or FMI binary compiles each once).
+
 Sanitizers: with ``NFBC_SANITIZE=1`` (``make sanitize``) every library is built with
 AddressSanitizer and UndefinedBehaviorSanitizer (:data:`SANITIZE_FLAGS`; other build ids, so
 other cache entries; prebuilt libraries are refused), and a library that cannot be built or loaded
@@ -41,7 +45,7 @@ import tempfile
 from pathlib import Path
 
 __all__ = ["CFLAGS", "SANITIZE_FLAGS", "enabled", "sanitizing", "build_flags", "build_id",
-           "cache_path", "compile_to", "load", "loaded_build_id"]
+           "cache_path", "compile_to", "compile_once", "load", "loaded_build_id"]
 
 # -O3 vectorises element-wise loops only: without contraction and fast-math no sum is reordered, so
 # the results are those of -O2 (the kernel's 26 x 26 eigenvalue clipping runs 19 % faster).
@@ -114,7 +118,8 @@ def cache_path(source: Path) -> Path:
 
 
 def compile_to(source: Path, out: Path, flags: tuple[str, ...] | None = None) -> Path:
-    """Compile the C file ``source`` into the shared library ``out``, with its build id.
+    """Compile the C file ``source`` into the shared library ``out``, with its build id (once per
+    process and compiler: :func:`compile_once`).
 
     Parameters
     ----------
@@ -141,18 +146,76 @@ def compile_to(source: Path, out: Path, flags: tuple[str, ...] | None = None) ->
     source, out = Path(source), Path(out)
     flags = build_flags() if flags is None else tuple(flags)
     ident = build_id(source, flags)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f"{out.name}.{os.getpid()}.tmp")
     cc = os.environ.get("CC") or "cc"
     stamp = f'const char nfbc_build_id[] = "{_STAMP}" NFBC_BUILD_ID;\n'.encode()
-    try:
+
+    def compile_into(tmp: Path) -> None:
         subprocess.run([cc, *flags, f'-DNFBC_BUILD_ID="{ident}"', "-o", str(tmp), str(source),
                         "-x", "c", "-", "-x", "none", "-lm"],
                        input=stamp, check=True, capture_output=True)
+
+    return compile_once(out, cc, ("build id", ident), compile_into)
+
+
+# What this process compiled (:func:`compile_once`): (key, compiler) -> (bytes, file mode).
+_COMPILED: dict[tuple, tuple[bytes, int]] = {}
+
+
+def compile_once(out: Path, cc: str, key: tuple, compile_into) -> Path:
+    """``out`` written by ``compile_into(tmp)`` (a compiler run writing the file ``tmp``), or, when
+    this process already compiled ``key`` with the compiler ``cc``, from the bytes it wrote then.
+
+    Parameters
+    ----------
+    out : Path
+        The file to write; its directory is created. Written atomically (a pid-suffixed temporary
+        file renamed into place).
+    cc : str
+        The compiler command (``$CC``). It is part of the key as the file it runs (resolved path,
+        size, modification time): a compiler replaced or a ``$CC`` changed compiles afresh; a
+        ``cc`` not found is never remembered (the compilation reports it).
+    key : tuple
+        Everything else the output depends on: the source's content, the flags, the include
+        directories (e.g. a build id).
+    compile_into : callable
+        ``compile_into(tmp)``; what it raises propagates and nothing is remembered.
+
+    Returns
+    -------
+    Path
+        ``out``.
+    """
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    full = _compiler(cc)
+    full = None if full is None else (key, full)
+    tmp = out.with_name(f"{out.name}.{os.getpid()}.tmp")
+    try:
+        if full is not None and full in _COMPILED:
+            data, mode = _COMPILED[full]
+            tmp.write_bytes(data)
+            os.chmod(tmp, mode)
+        else:
+            compile_into(tmp)
+            if full is not None:
+                _COMPILED[full] = tmp.read_bytes(), tmp.stat().st_mode & 0o7777
         os.replace(tmp, out)
     finally:
         tmp.unlink(missing_ok=True)
     return out
+
+
+def _compiler(cc: str) -> tuple | None:
+    """The compiler ``cc`` runs, as (command, resolved path, size, modification time), or None
+    when it cannot be found."""
+    path = shutil.which(cc)
+    if path is None:
+        return None
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return cc, os.path.realpath(path), st.st_size, st.st_mtime_ns
 
 
 def loaded_build_id(lib: ctypes.CDLL) -> str | None:
