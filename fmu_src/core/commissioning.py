@@ -33,6 +33,7 @@ class Commissioning:
 
     def _start_tracking(self, s: ControllerState) -> None:
         cfg, m = self.config, self.m
+        self._settled_estimate(s)
         if cfg.extended and not cfg.observer_model_while_commissioning and self.exact is None:
             # Bumpless hand-over: sigma_hat carried the whole model error while the observer ran on
             # the prior model; the part the identified model now explains is taken out of it.
@@ -51,6 +52,26 @@ class Commissioning:
         for j, (mdl, act) in enumerate(zip(self.models, self.active)):
             n = mdl.n_params if act is None else len(act)
             s.P[j] = self.per_sample.track_P0 * np.eye(n)
+
+    def _settled_estimate(self, s: ControllerState) -> None:
+        """Tracking starts from the identifier's filtered derivatives of ``y``.
+
+        The arm has settled (``settle_time`` at u = 0), but the high-gain observer's estimates of
+        the derivatives of ``y`` are at any sample its response to the latest measurement
+        increments: on an encoder, one count that falls on the hand-over sample gives x_hat_4 of
+        about ``q / eta^3`` (for 4096 counts about 500 rad/s^3) and sigma_hat as much again,
+        which the bumpless hand-over and the first control turn into a kick of the arm. The
+        state-variable filter of the identifier (``svf_lambda``) holds the same derivatives
+        averaged over the counts; with the arm at rest its lag costs nothing. sigma_hat is
+        taken consistent with them on the prior model the observer runs on."""
+        if self.C is None or self.exact is not None:
+            return
+        m = self.m
+        w = s.wy                          # y_f, y_f', ..., y_f^(m) of the filter of order m + 1
+        s.xe[1:m] = w[1:m]
+        if self.config.extended and not self.config.observer_model_while_commissioning:
+            F_prior, _ = self._model(self.theta_prior)
+            s.xe[m] = (w[m] - F_prior(s.xe[:m], s.u)[m - 1]) / self.sigma_gain
 
     def _smoothing_level(self, s: ControllerState) -> int:
         """The first level whose predicted noise-induced RMS du is within ``du_noise``

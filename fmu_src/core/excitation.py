@@ -67,6 +67,11 @@ ERR_NONE, ERR_NOT_MOVED, ERR_TOO_SHORT, ERR_NO_SIGNAL = 0, 1, 2, 3
 STAGE_PROBE, STAGE_HOLD, STAGE_EXCITE, STAGE_SETTLE, STAGE_FIXED = 0, 1, 2, 3, 4
 
 
+# [rad/s] multisine lines of the adaptive excitation above it rise in amplitude with their
+# frequency (AdaptiveExcitation); measured in docs/design.md row 20
+RISE_OMEGA = 4.3
+
+
 class AdaptiveExcitation:
     """Commissioning whose excitation follows from what it measures (no plant knowledge).
 
@@ -80,8 +85,9 @@ class AdaptiveExcitation:
                 (or the same ``lookahead`` seconds ahead at the observer's rate estimate)
         hold    u held for probe_hold, and on until y no longer moves outward (at most 4x);
                 gamma_hat = u / (sin(y_h) - sin y_0), y_h the mean of the hold's mean and peak
-        excite  u = s(tau) [w(tau) A sum_j sin(omega_j tau + phi_j) + B sin(phi_0 + omega_b (tau - tau_2))]
+        excite  u = s(tau) [w(tau) A sum_j r_j sin(omega_j tau + phi_j) + B sin(phi_0 + omega_b (tau - tau_2))]
                 with A = rms_ratio |gamma_hat| sqrt(2/n), B = gamma_hat sin(bias_angle),
+                r_j = max(1, omega_j / RISE_OMEGA) (module constant: the lines rise with frequency),
                 sin(phi_0) = u_hold / B (continuous at tau_2), omega_b chosen so that the bias
                 ends at zero at the end of the excitation (one full swing to -B and back)
         settle  u = 0
@@ -100,6 +106,11 @@ class AdaptiveExcitation:
     stops commissioning with an error saying so (the arm is lighter or less damped than the
     excitation can keep within the bound); so does an arm that the probe's largest torque hardly
     moves.
+
+    The multisine lines above ``RISE_OMEGA`` carry a torque proportional to their frequency: the
+    arm's motion falls at least as ``1 / omega^2`` with frequency, and the high lines are what
+    identifies the input gain beta apart from the damping term of alpha (docs/design.md row 20); the
+    motion they add is small, the low lines (which move the arm) are as before.
 
     The multisine frequencies, phases and taper are those of :class:`Excitation`. All times are in
     seconds and converted with the sample period ``T``. The evolving part lives in the controller
@@ -148,6 +159,7 @@ class AdaptiveExcitation:
         self.omega = np.geomspace(omega_min, omega_max, n)
         self.phase = np.random.default_rng(seed).uniform(0.0, 2.0 * math.pi, n)
         self.unit = math.sqrt(2.0 / n)
+        self.rise = np.maximum(1.0, self.omega / RISE_OMEGA)
         self.taper = taper
         self.guard_y = guard * y_max
         self.guard_factor = guard_factor
@@ -254,7 +266,7 @@ class AdaptiveExcitation:
             tp = min(self.taper, dur / 2.0)
             if edge < tp:
                 w = 0.5 - 0.5 * math.cos(math.pi * max(edge, 0.0) / tp)
-        multisine = c[C_A] * float(np.sin(self.omega * (k * T) + self.phase).sum())
+        multisine = c[C_A] * float((self.rise * np.sin(self.omega * (k * T) + self.phase)).sum())
         bias = c[C_B] * math.sin(c[C_PHI0] + c[C_WB] * tau)
         return c[C_SCALE] * w * multisine + c[C_BSCALE] * bias
 

@@ -12,6 +12,7 @@ from cosim.engine import metrics
 from cosim.simulate import simulate
 from fmu_src.core.configs import paper_config
 from fmu_src.core.config_file import default_config
+from fmu_src.core.excitation import RISE_OMEGA
 
 pytestmark = pytest.mark.slow
 
@@ -72,7 +73,11 @@ def test_commissioning_runs_at_negative_times_with_bounded_excitation(run_a):
     cfg = default_config()
     assert t[0] == pytest.approx(-cfg.commissioning_time)
     assert np.all(phase[t < 0] == 0) and np.all(phase[t >= 0] == 1)
-    bound = cfg.excitation_rms * np.sqrt(2 * cfg.excitation_n) + cfg.bias_amplitude
+    # the construction bound of the design amplitudes: multisine lines of RMS excitation_rms
+    # (amplitude excitation_rms sqrt(2/n)), each times its rise r_j (excitation.RISE_OMEGA), plus the bias
+    omega = np.geomspace(cfg.excitation_omega_min, cfg.excitation_omega_max, cfg.excitation_n)
+    rise = np.maximum(1.0, omega / RISE_OMEGA)
+    bound = cfg.excitation_rms * np.sqrt(2 / cfg.excitation_n) * rise.sum() + cfg.bias_amplitude
     assert np.max(np.abs(u[t < 0])) <= bound
     assert np.all(u[(t < 0) & (t >= -cfg.settle_time + 0.01)] == 0.0)
 
