@@ -62,10 +62,11 @@ def test_envelope_short(family_root, cluster, tmp_path):
     assert agg["success_rate"] >= 11 / 12
     assert agg["anchor"]["success_rate"] >= 11 / 12
     m = agg["metrics"]
-    # measured on these 12 samples (main, make envelope): RMS e max 0.0077; RMS du p50 0.74;
-    # max |u| p95 8.3
-    assert m["rms_e"]["p50"] <= 0.01 and m["rms_e"]["max"] <= 0.02
-    assert m["chatter_rms_du"]["p50"] <= 1.0 and m["max_abs_u"]["p95"] <= 15.0
+    # measured on these 12 samples (adaptive runs through the FMUs): 11 ok (sample 7 stops
+    # commissioning at the y_max bound, with its error); RMS e p50 0.0014, max 0.0018; RMS du
+    # p50 0.59; max |u| p95 6.5
+    assert m["rms_e"]["p50"] <= 0.005 and m["rms_e"]["max"] <= 0.005
+    assert m["chatter_rms_du"]["p50"] <= 0.8 and m["max_abs_u"]["p95"] <= 10.0
     ratio = agg["anchor"]["ratio"]["rms_e"]["p95"]
     assert ratio is not None and 0.3 <= ratio <= 6.0
     _commissioning_within_bound(agg)
@@ -73,9 +74,9 @@ def test_envelope_short(family_root, cluster, tmp_path):
 
 def test_envelope_payload_short(family_root, cluster, tmp_path):
     agg = _run("envelope-payload", family_root, cluster, tmp_path)
-    assert agg["success_rate"] >= 10 / 12          # measured: 11 / 12
+    assert agg["success_rate"] >= 11 / 12          # measured: 12 / 12
     m = agg["metrics"]
-    assert m["rms_e"]["p50"] <= 0.015                # measured: 0.0068
+    assert m["rms_e"]["p50"] <= 0.01                 # measured: 0.0056
     for t in ("recovery_15s", "recovery_25s"):     # back within 0.05 rad after each change
         assert m[t]["n"] >= 8 and m[t]["p50"] <= 1.0
     _commissioning_within_bound(agg)
