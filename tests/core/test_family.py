@@ -102,6 +102,16 @@ def test_the_smoothing_follows_the_measured_noise(monkeypatch, noise, quantizati
     assert metrics.rms((r["y"] - r["y_d"])[t >= 0]) <= 0.0075
 
 
+@pytest.mark.parametrize("counts", [4096, 5000])
+def test_a_count_at_the_hand_over_does_not_kick_the_arm(counts):
+    """Tracking starts from the identifier's filtered derivatives of y, not from the observer's
+    response to the last count (docs/design.md row 21): from the observer's state these encoders
+    threw the link 0.12 and 0.14 rad in the first second; measured now 0.002."""
+    r = simulate(Scenario("hand-over", 1.0, quantization=counts, seed=1))
+    assert r["status"] == "ok", r["message"]
+    t, e = r["t"], r["y"] - r["y_d"]
+    assert metrics.max_abs(e[t >= 0]) <= 0.01
+
 def test_noise_estimate_of_commissioning():
     for noise in (1e-4, 3e-4, 1e-3):
         ctrl = Controller(default_config())
