@@ -63,15 +63,18 @@ class Commissioning:
         which the bumpless hand-over and the first control turn into a kick of the arm. The
         state-variable filter of the identifier (``svf_lambda``) holds the same derivatives
         averaged over the counts; with the arm at rest its lag costs nothing. sigma_hat is
-        taken consistent with them on the prior model the observer runs on."""
+        taken consistent with them on the model the observer ran on while commissioning (the
+        bumpless hand-over then moves it onto the identified one). The exact-model anchor keeps
+        the observer's state."""
         if self.C is None or self.exact is not None:
             return
         m = self.m
         w = s.wy                          # y_f, y_f', ..., y_f^(m) of the filter of order m + 1
         s.xe[1:m] = w[1:m]
-        if self.config.extended and not self.config.observer_model_while_commissioning:
-            F_prior, _ = self._model(self.theta_prior)
-            s.xe[m] = (w[m] - F_prior(s.xe[:m], s.u)[m - 1]) / self.sigma_gain
+        if self.config.extended:
+            F, _ = self._model(s.theta if self.config.observer_model_while_commissioning
+                               else self.theta_prior)
+            s.xe[m] = (w[m] - F(s.xe[:m], s.u)[m - 1]) / self.sigma_gain
 
     def _smoothing_level(self, s: ControllerState) -> int:
         """The first level whose predicted noise-induced RMS du is within ``du_noise``
