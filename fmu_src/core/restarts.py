@@ -14,7 +14,13 @@ from .identifier import ChangeDetector, filter_transient_basis
 from .rls import rls_update
 from .state import ControllerState
 
-__all__ = ["ChangeRestarts"]
+__all__ = ["ChangeRestarts", "RESTART_G_FACTOR"]
+
+# The restart's initial covariance of the g consequents (beta's, the input gain's) is this many
+# times change_P0, that of the f consequents change_P0: a payload step moves beta by a factor
+# (about 2.2 on the Table 1 arm at m_p x 4) and the loop's recovery waits on it, while the f rule
+# constants move by a small part of theirs (docs/design.md, row 6b).
+RESTART_G_FACTOR = 3.0
 
 
 class ChangeRestarts:
@@ -37,6 +43,9 @@ class ChangeRestarts:
         self.restart_active = np.concatenate([act, n + np.arange(n_svf)])
         self.restart_lower = np.concatenate([mdl.lower, np.full(n_svf, -np.inf)])
         self.restart_upper = np.concatenate([mdl.upper, np.full(n_svf, np.inf)])
+        # the restart's initial covariance, relative to change_P0 (RESTART_G_FACTOR)
+        self.restart_P0 = np.where(self.restart_active[:-n_svf] >= mdl.nf, RESTART_G_FACTOR, 1.0)
+        self.restart_P0 = np.concatenate([self.restart_P0, np.ones(n_svf)])
 
     def _change_and_restart(self, s: ControllerState, phi: np.ndarray, target: float) -> bool:
         """Test for an abrupt plant change; while a restart runs, do its RLS step.
@@ -44,7 +53,7 @@ class ChangeRestarts:
         On a detected change (not within ``change_holdoff`` of the last one) the consequents go
         back to their values at the start of tracking (``change_fallback``), and for
         ``change_restart_time`` the adapting consequents are re-estimated from ``change_P0 I``
-        together with free coefficients ``nu`` of the filter's free-response modes, which carry
+        (``RESTART_G_FACTOR change_P0`` on the g consequents) together with free coefficients ``nu`` of the filter's free-response modes, which carry
         the old plant's part of the filtered data (identifier.py). sigma_hat is left alone: it
         estimates the error of the model against the plant before the change.
 
@@ -63,7 +72,7 @@ class ChangeRestarts:
             if cfg.change_fallback:
                 for t, ref in zip(s.theta, s.theta_ref):
                     t[:] = ref
-            s.P[0] = self.per_sample.change_P0 * np.eye(len(self.restart_active))
+            s.P[0] = np.diag(self.per_sample.change_P0 * self.restart_P0)
             s.nu[:] = 0.0
             s.nu_scale = ms
         if s.k_change < 0:
