@@ -16,11 +16,13 @@ from .state import ControllerState
 
 __all__ = ["ChangeRestarts", "RESTART_G_FACTOR"]
 
-# The restart's initial covariance of the g consequents (beta's, the input gain's) is this many
-# times change_P0, that of the f consequents change_P0: a payload step moves beta by a factor
-# (about 2.2 on the Table 1 arm at m_p x 4) and the loop's recovery waits on it, while the f rule
-# constants move by a small part of theirs (docs/design.md, row 6b).
-RESTART_G_FACTOR = 3.0
+# The restart's initial covariance of a g consequent (beta's, the input gain's) is change_P0 times
+# max(1, RESTART_G_FACTOR (v / v_prior)^2), v its value at the start of tracking (the restart's
+# fallback) and v_prior the configuration's prior; the f consequents start from change_P0. A
+# payload step moves beta by a factor (about 2.2 on the Table 1 arm at m_p x 4) and the loop's
+# recovery waits on it; relative to beta's own size, the restart releases it as much on an arm whose
+# beta is low as on one whose beta is high (docs/design.md, row 6b).
+RESTART_G_FACTOR = 1.5
 
 
 class ChangeRestarts:
@@ -43,9 +45,11 @@ class ChangeRestarts:
         self.restart_active = np.concatenate([act, n + np.arange(n_svf)])
         self.restart_lower = np.concatenate([mdl.lower, np.full(n_svf, -np.inf)])
         self.restart_upper = np.concatenate([mdl.upper, np.full(n_svf, np.inf)])
-        # the restart's initial covariance, relative to change_P0 (RESTART_G_FACTOR)
-        self.restart_P0 = np.where(self.restart_active[:-n_svf] >= mdl.nf, RESTART_G_FACTOR, 1.0)
-        self.restart_P0 = np.concatenate([self.restart_P0, np.ones(n_svf)])
+        # the g consequents among the restart's, with their priors (RESTART_G_FACTOR)
+        cons = self.restart_active[:-n_svf]
+        prior = self.theta_prior[0][cons]
+        self.restart_g = np.flatnonzero((cons >= mdl.nf) & (prior != 0.0))
+        self.restart_g_prior = prior[self.restart_g]
 
     def _change_and_restart(self, s: ControllerState, phi: np.ndarray, target: float) -> bool:
         """Test for an abrupt plant change; while a restart runs, do its RLS step.
@@ -53,9 +57,10 @@ class ChangeRestarts:
         On a detected change (not within ``change_holdoff`` of the last one) the consequents go
         back to their values at the start of tracking (``change_fallback``), and for
         ``change_restart_time`` the adapting consequents are re-estimated from ``change_P0 I``
-        (``RESTART_G_FACTOR change_P0`` on the g consequents) together with free coefficients ``nu`` of the filter's free-response modes, which carry
-        the old plant's part of the filtered data (identifier.py). sigma_hat is left alone: it
-        estimates the error of the model against the plant before the change.
+        (the g consequents' entries scaled by their size, ``RESTART_G_FACTOR``) together with
+        free coefficients ``nu`` of the filter's free-response modes, which carry the old plant's
+        part of the filtered data (identifier.py). sigma_hat is left alone: it estimates the error
+        of the model against the plant before the change.
 
         Returns
         -------
@@ -72,7 +77,10 @@ class ChangeRestarts:
             if cfg.change_fallback:
                 for t, ref in zip(s.theta, s.theta_ref):
                     t[:] = ref
-            s.P[0] = np.diag(self.per_sample.change_P0 * self.restart_P0)
+            scale = np.ones(len(self.restart_active))
+            v = theta[self.restart_active[self.restart_g]] / self.restart_g_prior
+            scale[self.restart_g] = np.maximum(1.0, RESTART_G_FACTOR * v * v)
+            s.P[0] = np.diag(self.per_sample.change_P0 * scale)
             s.nu[:] = 0.0
             s.nu_scale = ms
         if s.k_change < 0:
