@@ -129,3 +129,29 @@ def test_payload_step_is_detected_and_a_restart_survives_copy_and_bytes():
         np.testing.assert_array_equal(other.P[0], ends[0].P[0])
         assert other.u == ends[0].u
     assert ends[0].P[0].shape == (n_act, n_act)          # transient terms dropped afterwards
+
+
+def test_restart_covariance_of_beta_follows_its_size(monkeypatch):
+    """A restart releases beta's consequent by change_P0 max(1, RESTART_G_FACTOR (v / v_prior)^2)
+    (v its value at the start of tracking), the f rule constants by change_P0."""
+    from fmu_src.core import restarts
+    ctrl = Controller(default_config().with_parameters({"commissioning_time": 3.0,
+                                                        "settle_time": 1.0}))
+    s = ctrl.initial_state()
+    _drive(ctrl, s, np.full(4, 0.01), 500, fj.FlexibleJointParams())
+    assert s.k_change == -1 and math.isfinite(s.id_level)
+    monkeypatch.setattr(restarts, "rls_update", lambda *a, **k: None)   # the restart's P0 alone
+    cons = ctrl.restart_active[:-(ctrl.m + 1)]
+    g = cons >= ctrl.models[0].nf
+    assert g.sum() == 1
+    prior = ctrl.theta_prior[0][cons[g]]
+    P0 = ctrl.per_sample.change_P0
+    for v, factor in ((1.4, restarts.RESTART_G_FACTOR * 1.4 ** 2), (0.5, 1.0)):
+        st = s.copy()
+        st.theta_ref[0][cons[g]] = v * prior
+        phi = np.ones_like(st.theta[0])
+        assert ctrl._change_and_restart(st, phi, 1e6)                    # a change, flagged
+        assert st.k_change == st.k
+        d = np.diag(st.P[0])[:len(cons)]
+        assert d[g] == pytest.approx(P0 * factor)
+        assert np.all(d[~g] == P0)
