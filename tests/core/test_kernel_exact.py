@@ -28,9 +28,10 @@ from plant_model import dc_motor_arm as dc
 from plant_model import flexible_joint as fj
 from plant_model import normal_form
 
+from nfbc_testing.kernel_parity import EPS, STATE_ARRAYS, atol, perturbed, three_steps
+
 lib = kernel.load()
 pytestmark = pytest.mark.skipif(lib is None, reason="no C compiler: the numpy path runs")
-EPS = np.finfo(float).eps
 
 # plant -> (configuration file, parameters, exact model factory, plant step, sub-steps per 0.01 s,
 #           told change (sample, values) as the scenarios make it)
@@ -64,16 +65,6 @@ def _setup(plant):
     name, cls, factory, step, sub, change = PLANTS[plant]
     cfg = load_config(DEFAULT_CONFIG_FILE.parent / name)
     return cfg, cls(), factory, step, sub, change
-
-
-def _probe(state, rng):
-    """``state`` with every real array changed by 4 eps relative, entry by entry (random signs)."""
-    probe = state.copy()
-    for a in (probe.xe, probe.wy, probe.wu, probe.wr, probe.K, probe.xi, probe.theta[0]):
-        a *= 1 + 4 * EPS * rng.choice([-1.0, 1.0], a.shape)
-    d = 1 + 4 * EPS * rng.choice([-1.0, 1.0], probe.P[0].shape[0])
-    probe.P[0][:] = d[:, None] * probe.P[0] * d[None, :]          # still symmetric
-    return probe
 
 
 # ---- the declared kinds are the plants' ----------------------------------------------------------
@@ -194,31 +185,22 @@ def test_the_kernel_and_the_numpy_exact_path_take_the_same_step(plant):
 
 
 def _same_step(fast, ref, state, y, rng):
-    probe = _probe(state, rng)
-    states, us = [state.copy(), state.copy(), probe], []
-    for ctrl, s, y_in in ((fast, states[0], y), (ref, states[1], y),
-                          (ref, states[2], y * (1 + 4 * EPS))):
-        try:
-            us.append(ctrl.step(s, y_in))
-        except ControllerError as exc:
-            us.append(exc)
+    states, us = three_steps(fast, ref, state, y, perturbed(state, rng))
     uf, ur, ud = us
     assert not isinstance(ur, ControllerError) and not isinstance(ud, ControllerError), us
     assert not isinstance(uf, ControllerError), uf
     bound = 1e-12 * max(1.0, abs(ur)) + 16 * abs(ud - ur)
     assert abs(uf - ur) <= bound, (state.k, uf, ur, bound)
     sf, sr, sd = states
-    for name in ("xe", "wy", "wu", "wr", "K", "mem", "xi", "diag", "theta", "P"):
+    for name in STATE_ARRAYS:
         a, b, c = (getattr(s, name) for s in (sf, sr, sd))
         a, b, c = (a[0], b[0], c[0]) if name in ("theta", "P") else (a, b, c)
         assert np.array_equal(np.isnan(a), np.isnan(b)), (state.k, name, a, b)
         finite = np.isfinite(b)
         if not finite.any():
             continue
-        atol = 1e-12 * max(1.0, np.max(np.abs(b[finite])))
-        if np.isfinite(c[finite]).all():
-            atol += 16 * np.max(np.abs(c[finite] - b[finite]))
-        assert np.max(np.abs(a[finite] - b[finite])) <= atol, (state.k, name, a, b, atol)
+        tol = atol(b, c, finite)
+        assert np.max(np.abs(a[finite] - b[finite])) <= tol, (state.k, name, a, b, tol)
     assert (sf.k, sf.phase, sf.id_quiet, sf.k_change) == (sr.k, sr.phase, sr.id_quiet, sr.k_change)
 
 

@@ -39,6 +39,7 @@ from fmu_src.core.stack import Controller
 
 from nfbc_testing.instances import FMI2_ERROR
 from nfbc_testing.instances import instantiate as new_instance
+from nfbc_testing.kernel_parity import STATE_ARRAYS, atol, perturbed, three_steps
 
 INF, NAN = math.inf, math.nan
 DEFAULT = default_config()
@@ -508,10 +509,6 @@ def kernel_case(draw):
     return cfg, [float(y) for y in ys], compare
 
 
-_STATE_ARRAYS = ("xe", "wy", "wu", "wr", "K", "mem", "xi", "diag", "theta", "P")
-EPS = np.finfo(float).eps
-
-
 @pytest.mark.skipif(__import__("fmu_src.core.kernel", fromlist=["load"]).load() is None,
                     reason="no C compiler: only the numpy path runs")
 @settings(**KERNEL_SETTINGS)
@@ -560,18 +557,7 @@ def _same_step(fast, ref, state, y):
     # the numpy step from the state and y changed by 4 eps relative, entry by entry (random
     # signs): how far rounding-sized differences in what the step starts from carry
     rng = np.random.default_rng(state.k)
-    probe = state.copy()
-    for a in (probe.xe, probe.wy, probe.wu, probe.wr, probe.K, probe.xi, probe.theta[0]):
-        a *= 1 + 4 * EPS * rng.choice([-1.0, 1.0], a.shape)
-    d = 1 + 4 * EPS * rng.choice([-1.0, 1.0], probe.P[0].shape[0])
-    probe.P[0][:] = d[:, None] * probe.P[0] * d[None, :]          # still symmetric
-    states, us = [state.copy(), state.copy(), probe], []
-    for ctrl, s, y_in in ((fast, states[0], y), (ref, states[1], y),
-                          (ref, states[2], y * (1 + 4 * EPS))):
-        try:
-            us.append(ctrl.step(s, y_in))
-        except ControllerError as exc:
-            us.append(exc)
+    states, us = three_steps(fast, ref, state, y, perturbed(state, rng))
     uf, ur, ud = us
     if any(isinstance(u, ControllerError) for u in us[:2]):
         assert type(uf) is type(ur), (uf, ur)
@@ -580,17 +566,15 @@ def _same_step(fast, ref, state, y):
     probed = not isinstance(ud, ControllerError)
     bound = 1e-12 * max(1.0, abs(ur)) + (16 * abs(ud - ur) if probed else 0.0)
     assert abs(uf - ur) <= bound, (uf, ur, bound)
-    for name in _STATE_ARRAYS:
+    for name in STATE_ARRAYS:
         a, b, c = (getattr(x, name) for x in (sf, sr, sd))
         a, b, c = (a[0], b[0], c[0]) if name in ("theta", "P") else (a, b, c)
         finite = np.isfinite(b)
         assert np.array_equal(np.isnan(a), np.isnan(b)), name
         if not finite.any():
             continue
-        atol = 1e-12 * max(1.0, np.max(np.abs(b[finite])))
-        if probed and c.shape == b.shape and np.isfinite(c[finite]).all():
-            atol += 16 * np.max(np.abs(c[finite] - b[finite]))
-        assert np.max(np.abs(a[finite] - b[finite])) <= atol, (name, a, b, atol)
+        tol = atol(b, c, finite, probed)
+        assert np.max(np.abs(a[finite] - b[finite])) <= tol, (name, a, b, tol)
     assert (sf.k, sf.phase, sf.id_quiet) == (sr.k, sr.phase, sr.id_quiet)
 
 
