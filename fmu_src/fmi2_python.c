@@ -936,12 +936,10 @@ static PyObject *call_method(PyObject *obj, const char *name, PyObject *args, in
     return r;
 }
 
-static fmi2Status slave_call(Instance *c, Call call, const char *method, PyObject *args,
-                             int nargs, PyObject **result)
+/* What a slave method returned (`r`, a new reference, or NULL with the exception set): the
+ * failure reported, or the log drained and `r` given to *result (or released). */
+static fmi2Status slave_returned(Instance *c, Call call, PyObject *r, PyObject **result)
 {
-    free(c->last_error);
-    c->last_error = NULL;
-    PyObject *r = call_method(c->slave, method, args, nargs);
     if (!r)
         return slave_failed(c, call);
     drain_log(c);
@@ -950,6 +948,14 @@ static fmi2Status slave_call(Instance *c, Call call, const char *method, PyObjec
     else
         decref(r);
     return fmi2OK;
+}
+
+static fmi2Status slave_call(Instance *c, Call call, const char *method, PyObject *args,
+                             int nargs, PyObject **result)
+{
+    free(c->last_error);
+    c->last_error = NULL;
+    return slave_returned(c, call, call_method(c->slave, method, args, nargs), result);
 }
 
 /* c->slave.<method>(a[, b]) as slave_call, the name from c->names (the references to `a` and
@@ -969,14 +975,7 @@ static fmi2Status slave_call_named(Instance *c, Call call, Method method, PyObje
                       : py.PyObject_CallMethodObjArgs(c->slave, name, a, b, NULL);
     decref(a);
     decref(b);
-    if (!r)
-        return slave_failed(c, call);
-    drain_log(c);
-    if (result)
-        *result = r;
-    else
-        decref(r);
-    return fmi2OK;
+    return slave_returned(c, call, r, result);
 }
 
 /* The slave object: the class called with the instantiation keywords. */

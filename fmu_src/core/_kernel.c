@@ -633,6 +633,14 @@ int nfbc_model_advance(const nfbc_model *model, const double *theta, int32_t n_t
     return model_advance(&md, theta, xi, u, T, nsub);
 }
 
+/* fg NaN, then the descriptor viewed into *md and the sizes checked: 0, or 1 (refused) */
+static int model_point(const nfbc_model *model, int32_t n_theta, int32_t n_x, model_t *md,
+                       double *fg)
+{
+    fg[0] = fg[1] = NAN;
+    return model_view(model, md) || n_theta != md->nf + md->ng || n_x < md->m;
+}
+
 /* f_hat and clipped g_hat of the identified last equation at x[n_x >= m] into fg[2] (outputs of
  * the controller, whatever the model's kind); returns 0, 1 undefined, 3 refused (as above; fg
  * NaN). */
@@ -640,8 +648,7 @@ int nfbc_model_last(const nfbc_model *model, const double *theta, int32_t n_thet
                     const double *x, int32_t n_x, double *fg)
 {
     model_t md;
-    fg[0] = fg[1] = NAN;
-    if (model_view(model, &md) || n_theta != md.nf + md.ng || n_x < md.m) return 3;
+    if (model_point(model, n_theta, n_x, &md, fg)) return 3;
     return model_last(&md, theta, x, fg);
 }
 
@@ -651,8 +658,7 @@ int nfbc_model_law(const nfbc_model *model, const double *theta, int32_t n_theta
                    const double *x, int32_t n_x, double *fg)
 {
     model_t md;
-    fg[0] = fg[1] = NAN;
-    if (model_view(model, &md) || n_theta != md.nf + md.ng || n_x < md.m) return 3;
+    if (model_point(model, n_theta, n_x, &md, fg)) return 3;
     return model_law(&md, theta, x, fg);
 }
 
