@@ -197,12 +197,20 @@ class FmuInstance:
         except Exception as exc:
             raise self._failure(function, None, t, exc) from None
 
-    def _raised(self, function: str, t: float | None, exc: BaseException) -> RunFailure:
-        """What a prepared call raises when its function raised ``exc`` (FMPy's wrappers raise
-        ``FMICallException`` for a status above fmi2Warning)."""
-        if isinstance(exc, FMICallException):
-            return self._failure(function, exc.status, t)
-        return self._failure(function, None, t, exc)
+    def _checked(self, function: str, t: float | None, fn: Callable[..., int], *args: Any) -> None:
+        """One prepared FMI call (:meth:`reader`, :meth:`writer`, :meth:`stepper`): as
+        :meth:`call` (the messages of the previous call dropped), and a returned status above
+        fmi2Warning is a failure too (FMPy's wrappers raise ``FMICallException`` for it)."""
+        if self._current:
+            self._current = []
+        try:
+            status = fn(*args)
+        except FMICallException as exc:
+            raise self._failure(function, exc.status, t) from None
+        except Exception as exc:
+            raise self._failure(function, None, t, exc) from None
+        if status > 1:
+            raise self._failure(function, status, t)
 
     def _call_message(self) -> str:
         """The most severe (latest among equals) message logged during the failing call, after
@@ -331,35 +339,20 @@ class FmuInstance:
             calls.append((name, functions[name], (fmi2ValueReference * n)(*vrs),
                           ctypes.c_size_t(n), (ctypes_of[kind] * n)()))
         component = self._component()
-        failed = self._failure
-        raised = self._raised
+        checked = self._checked
 
         if len(calls) == 1:  # one type: the values come back in the batch's order
             name, fn, vr, n, buf = calls[0]
 
             def read(t):
-                if self._current:
-                    self._current = []
-                try:
-                    status = fn(component, vr, n, buf)
-                except Exception as exc:
-                    raise raised(name, t, exc) from None
-                if status > 1:
-                    raise failed(name, status, t)
+                checked(name, t, fn, component, vr, n, buf)
                 return buf[:]
             return read
 
         def read_grouped(t):
             out: list[Any] = []
             for name, fn, vr, n, buf in calls:
-                if self._current:
-                    self._current = []
-                try:
-                    status = fn(component, vr, n, buf)
-                except Exception as exc:
-                    raise raised(name, t, exc) from None
-                if status > 1:
-                    raise failed(name, status, t)
+                checked(name, t, fn, component, vr, n, buf)
                 out += buf[:]             # a slice: a list made in C (iterating the array is slower)
             return out
         if grouped:
@@ -390,35 +383,20 @@ class FmuInstance:
             calls.append((name, functions[name], (fmi2ValueReference * n)(*vrs),
                           ctypes.c_size_t(n), (ctype * n)(), pos, convert))
         component = self._component()
-        failed = self._failure
-        raised = self._raised
+        checked = self._checked
 
         if len(calls) == 1 and len(calls[0][5]) == 1:  # one scalar (a connection): no loop
             name, fn, vr, n, buf, (p,), convert = calls[0]
 
             def write_one(values, t):
                 buf[0] = convert(values[p])
-                if self._current:
-                    self._current = []
-                try:
-                    status = fn(component, vr, n, buf)
-                except Exception as exc:
-                    raise raised(name, t, exc) from None
-                if status > 1:
-                    raise failed(name, status, t)
+                checked(name, t, fn, component, vr, n, buf)
             return write_one
 
         def write(values, t):
             for name, fn, vr, n, buf, pos, convert in calls:
                 buf[:] = [convert(values[p]) for p in pos]
-                if self._current:
-                    self._current = []
-                try:
-                    status = fn(component, vr, n, buf)
-                except Exception as exc:
-                    raise raised(name, t, exc) from None
-                if status > 1:
-                    raise failed(name, status, t)
+                checked(name, t, fn, component, vr, n, buf)
         return write
 
     def stepper(self, h: float) -> Callable[[float], None]:
@@ -429,18 +407,10 @@ class FmuInstance:
         if functions is None:
             return lambda t: self.do_step(t, h)
         fn, component, h = functions["fmi2DoStep"], self._component(), float(h)
-        failed = self._failure
-        raised = self._raised
+        checked = self._checked
 
         def step(t):
-            if self._current:
-                self._current = []
-            try:
-                status = fn(component, t, h, fmi2True)
-            except Exception as exc:
-                raise raised("fmi2DoStep", t, exc) from None
-            if status > 1:
-                raise failed("fmi2DoStep", status, t)
+            checked("fmi2DoStep", t, fn, component, t, h, fmi2True)
         return step
 
     def close(self) -> None:
